@@ -1,0 +1,3 @@
+from gstlo_cli.cli.app import main
+
+main()
