@@ -279,3 +279,22 @@ def test_option_errors(options, option):
 def test_directions_and_objects_are_consistent():
     assert DIRECTIONS == ((-1, 0), (0, 1), (1, 0), (0, -1))
     assert {o.interaction for o in OBJECT_BY_SYMBOL.values()} == {"eat", "kick"}
+
+
+def test_task_wrapper_apple_then_stone_succeeds():
+    wrappers = pytest.importorskip("gstlo_cli.envs.wrappers")
+    from gstlo_cli.tl import first_completion
+
+    task = wrappers.TaskWrapper(MiniHackEnv(layout_seed=0), "apple;stone")
+    _, info = task.reset(seed=9)
+    assert info["success"] is False
+    plan = task.unwrapped.shortest_plan(["apple", "stone"])
+    trace = [info["labels"]]
+    for i, a in enumerate(plan):
+        _, reward, term, trunc, info = task.step(a)
+        trace.append(info["labels"])
+        last = i == len(plan) - 1
+        assert info["success"] is last and term is last and not trunc
+        assert reward == (10.0 if last else 0.0)
+    assert first_completion("apple;stone", trace) == len(trace)
+    task.close()
