@@ -1,0 +1,194 @@
+"""Positive and negative trajectory buffers ``B_P`` and ``B_N`` (Section IV-A, Algorithm 1 l. 11).
+
+A trajectory is what the learner is allowed to keep of one episode: the observations
+``s_1 .. s_T`` (uint8 images, the last one included), the actions ``a_1 .. a_{T-1}``, the success
+bit ``l_k``, and bookkeeping of its own making: which task and which rebuilt-FSM node it was
+collected for (the working node of Section IV-B) and the index at which the guidance by the FF
+heads reached that node's important state (``cond_index``; -1 when guidance failed, so the
+trajectory is not *conditioned on* the node). Nothing about true labels or positions is stored.
+
+Capacity is counted in stored observations (images), because that is what costs memory; when a
+buffer is full the oldest trajectories are dropped first. Sampling draws from a caller-supplied
+``numpy.random.Generator`` so runs are reproducible.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class Trajectory:
+    """One episode as the learner saw it.
+
+    ``obs`` has one more row than ``actions``: ``obs[t + 1]`` is the state reached by
+    ``actions[t]``.
+    """
+
+    obs: np.ndarray
+    """uint8 [T, H, W, C]: every observation of the episode, the final one included."""
+    actions: np.ndarray
+    """int64 [T - 1]: the action taken in ``obs[t]``."""
+    success: bool
+    """The episode's binary task-completion label ``l_k``."""
+    task: int
+    """Index of the task (in the grounder's task list) the episode was run for."""
+    node: str
+    """Rebuilt-FSM node the episode was conditioned on (the working node when it started)."""
+    cond_index: int
+    """Index in ``obs`` where the node's important state was reached; -1 if it never was."""
+    episode_id: int
+    """Grounder-wide episode number (the observer's key together with a step index)."""
+    stage_indices: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    """int64 [len(path)]: index in ``obs`` where each important state of the path was reached."""
+
+    def __post_init__(self) -> None:
+        if self.obs.ndim != 4 or self.obs.dtype != np.uint8:
+            raise ValueError(
+                f"Trajectory.obs must be uint8 [T, H, W, C], got {self.obs.dtype} {self.obs.shape}"
+            )
+        if self.actions.shape != (self.obs.shape[0] - 1,):
+            raise ValueError(
+                f"Trajectory.actions must have len(obs) - 1 = {self.obs.shape[0] - 1} entries, "
+                f"got shape {self.actions.shape}"
+            )
+        if not -1 <= self.cond_index < self.obs.shape[0]:
+            raise ValueError(
+                f"Trajectory.cond_index {self.cond_index} outside [-1, {self.obs.shape[0]})"
+            )
+
+    @property
+    def conditioned(self) -> bool:
+        """True when the episode reached the important state of its node (Section IV-B)."""
+        return self.cond_index >= 0
+
+    def __len__(self) -> int:
+        return int(self.obs.shape[0])
+
+    def to_dict(self) -> dict:
+        """Arrays and plain values only (checkpoint-safe)."""
+        return {
+            "obs": self.obs,
+            "actions": self.actions,
+            "success": bool(self.success),
+            "task": int(self.task),
+            "node": str(self.node),
+            "cond_index": int(self.cond_index),
+            "episode_id": int(self.episode_id),
+            "stage_indices": self.stage_indices,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Trajectory:
+        return cls(
+            obs=np.asarray(d["obs"], dtype=np.uint8),
+            actions=np.asarray(d["actions"], dtype=np.int64),
+            success=bool(d["success"]),
+            task=int(d["task"]),
+            node=str(d["node"]),
+            cond_index=int(d["cond_index"]),
+            episode_id=int(d["episode_id"]),
+            stage_indices=np.asarray(d["stage_indices"], dtype=np.int64),
+        )
+
+
+class TrajectoryBuffer:
+    """A FIFO store of trajectories bounded by the number of observations it holds."""
+
+    def __init__(self, capacity_states: int) -> None:
+        if capacity_states < 1:
+            raise ValueError(
+                f"TrajectoryBuffer: capacity_states must be >= 1, got {capacity_states}"
+            )
+        self.capacity_states = int(capacity_states)
+        self._items: deque[Trajectory] = deque()
+        self._n_states = 0
+        self.n_added = 0
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def __iter__(self) -> Iterator[Trajectory]:
+        return iter(self._items)
+
+    @property
+    def n_states(self) -> int:
+        """Observations held."""
+        return self._n_states
+
+    def add(self, traj: Trajectory) -> None:
+        """Append ``traj``, dropping the oldest trajectories while over capacity (never ``traj``)."""
+        self._items.append(traj)
+        self._n_states += len(traj)
+        self.n_added += 1
+        while self._n_states > self.capacity_states and len(self._items) > 1:
+            old = self._items.popleft()
+            self._n_states -= len(old)
+
+    def select(
+        self, task: int | None = None, node: str | None = None, conditioned: bool | None = None
+    ) -> list[Trajectory]:
+        """Trajectories matching every filter given (Algorithm 1, line 16)."""
+        return [
+            t
+            for t in self._items
+            if (task is None or t.task == task)
+            and (node is None or t.node == node)
+            and (conditioned is None or t.conditioned == conditioned)
+        ]
+
+    def sample(self, n: int, rng: np.random.Generator) -> list[Trajectory]:
+        """``n`` trajectories drawn uniformly with replacement (empty list when empty)."""
+        if not self._items or n <= 0:
+            return []
+        idx = rng.integers(0, len(self._items), size=n)
+        return [self._items[i] for i in idx]
+
+    def state_dict(self) -> dict:
+        return {
+            "capacity_states": self.capacity_states,
+            "n_added": self.n_added,
+            "items": [t.to_dict() for t in self._items],
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.capacity_states = int(state["capacity_states"])
+        self.n_added = int(state["n_added"])
+        self._items = deque(Trajectory.from_dict(d) for d in state["items"])
+        self._n_states = sum(len(t) for t in self._items)
+
+
+def choose(items: list, n: int, rng: np.random.Generator) -> list:
+    """Up to ``n`` distinct items drawn uniformly without replacement, in drawing order."""
+    if len(items) <= n:
+        return list(items)
+    idx = rng.choice(len(items), size=n, replace=False)
+    return [items[i] for i in idx]
+
+
+def sample_transitions(
+    trajectories: list[Trajectory], n: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``n`` transitions ``(s_t, a_t, s_{t+1})`` drawn uniformly over all steps of ``trajectories``.
+
+    Returns ``(obs [n, H, W, C], actions [n], next_obs [n, H, W, C])`` (Algorithm 1, line 23).
+    """
+    lengths = np.array([len(t.actions) for t in trajectories], dtype=np.int64)
+    keep = np.flatnonzero(lengths > 0)
+    if keep.size == 0:
+        raise ValueError("sample_transitions: no trajectory has a transition")
+    lengths = lengths[keep]
+    cum = np.cumsum(lengths)
+    flat = rng.integers(0, int(cum[-1]), size=n)
+    which = np.searchsorted(cum, flat, side="right")
+    step = flat - (cum[which] - lengths[which])
+    obs = np.stack([trajectories[keep[w]].obs[s] for w, s in zip(which, step, strict=True)])
+    nxt = np.stack([trajectories[keep[w]].obs[s + 1] for w, s in zip(which, step, strict=True)])
+    act = np.array(
+        [trajectories[keep[w]].actions[s] for w, s in zip(which, step, strict=True)], dtype=np.int64
+    )
+    return obs, act, nxt

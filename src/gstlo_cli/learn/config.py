@@ -1,0 +1,287 @@
+"""One typed configuration for a GSTLO run (Algorithm 1, Appendix E, Table I).
+
+``LearnerConfig`` holds every hyperparameter of the learner; its nested sections are the
+configs of the parts (``representation``, ``importance``, ``ff``, ``ppo``). Every part of
+Algorithm 1 has a switch here to turn it off for the ablations (``pre_fr``, ``exploration``,
+``guidance``, ``representation.kind``, ``importance.l1_penalty``, ``importance.next_rule``).
+
+Round trip: ``to_dict`` / ``from_dict`` (JSON-able, nested), ``to_toml`` / ``from_toml`` (one
+``[table]`` per section). TOML has no null: ``None`` is written as the string ``"none"`` and read
+back as None for fields that may be None. ``validate`` (run by ``from_dict`` and the grounder)
+raises ``ConfigError`` naming the dotted key, e.g. ``importance.kappa``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, get_args, get_origin, get_type_hints
+
+from gstlo_cli.learn.exploration import PPOConfig
+from gstlo_cli.learn.first_occupancy import FFConfig
+from gstlo_cli.learn.importance import ImportanceConfig
+from gstlo_cli.learn.representation import RepresentationConfig
+
+Exploration = Literal["ppo", "random"]
+Guidance = Literal["ff", "none"]
+
+
+class ConfigError(ValueError):
+    """A configuration value is missing, unknown, of the wrong type or out of range."""
+
+    def __init__(self, key: str, reason: str) -> None:
+        super().__init__(f"config key {key!r}: {reason}")
+        self.key = key
+        self.reason = reason
+
+
+@dataclass
+class LearnerConfig:
+    """Hyperparameters of the GSTLO learner (Algorithm 1); defaults follow the paper."""
+
+    train_every: int = 5
+    """T: completed episodes (over all parallel environments) between training periods."""
+    rounds_without_discovery: int = 20
+    """K: conditioned trajectories at the working node without a new next state before it is
+    fully discovered (Section IV-B: "collecting K more trajectories ...")."""
+    similarity: float = 0.9
+    """kappa of eq. 7 and of pre_FR: cosine similarity of f_theta at which two states are one."""
+    pre_fr: bool = True
+    """pre_FR of eq. 6; False uses whole trajectories (Baseline-1 of the ablations)."""
+    exploration: Exploration = "ppo"
+    """pi_exp after the working node: "ppo" (GRU, recurrent PPO) or "random" (Fig. 12 ablation)."""
+    guidance: Guidance = "ff"
+    """How the path v0 -> working node is followed: "ff" (greedy FF heads, Algorithm 1 line 8)
+    or "none" (pi_exp from the start; a trajectory is conditioned when it passes the path's
+    important states in order by itself)."""
+    stage_step_limit: int = 60
+    """Steps allowed to reach each important state of the path under FF guidance; on failure
+    the episode goes on with pi_exp and is not conditioned on the working node."""
+    min_positive_per_node: int = 10
+    """Conditioned positive trajectories needed before a working node can be closed."""
+    leaf_fraction: float = 0.5
+    """A working node is joined to vT when at least this fraction of the episodes that reached
+    its important state succeeded right there."""
+    leaf_min_arrivals: int = 5
+    """Arrivals at the working node's important state needed before the leaf test is made."""
+    max_node_trajectories: int = 4000
+    """Conditioned trajectories after which a working node with no next state is given up on."""
+    max_important_states: int | None = None
+    """Size of S_I (and of the FF heads); None: number of task symbols + 2 (spare for mistakes)."""
+    buffer_capacity_states: int = 300_000
+    """Observations each of B_P and B_N holds at most (oldest trajectories dropped)."""
+    max_episode_steps: int = 1000
+    """Initial per-environment episode storage; grows if an episode is longer."""
+    metrics_every: int = 5000
+    """Environment steps between calls of the metrics hook."""
+    success_reward: float = 10.0
+    """Reward R_F given to pi_exp for a successful episode (Table I), from the success bit."""
+    device: str = "cpu"
+    """torch device of every network."""
+    representation: RepresentationConfig = field(default_factory=RepresentationConfig)
+    """f_theta (Section IV-C1)."""
+    importance: ImportanceConfig = field(default_factory=ImportanceConfig)
+    """L_omega and discovery (eq. 5)."""
+    ff: FFConfig = field(default_factory=FFConfig)
+    """First-occupancy features F_theta (Appendix A, eq. 7, 8)."""
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    """pi_exp and recurrent PPO (Section IV-C2, Table I)."""
+
+    # -- round trip --------------------------------------------------------------------------
+
+    def to_dict(self) -> dict[str, Any]:
+        return _to_dict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> LearnerConfig:
+        if not isinstance(data, dict):
+            raise ConfigError("<root>", f"expected a table/object, got {type(data).__name__}")
+        cfg = _from_dict(cls, data, "")
+        cfg.validate()
+        return cfg
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> LearnerConfig:
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ConfigError("<root>", f"not valid JSON: {exc}") from exc
+        return cls.from_dict(data)
+
+    def to_toml(self) -> str:
+        data = self.to_dict()
+        top = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)]
+        parts = ["\n".join(top)]
+        for k, v in data.items():
+            if isinstance(v, dict):
+                body = "\n".join(f"{kk} = {_toml_value(vv)}" for kk, vv in v.items())
+                parts.append(f"[{k}]\n{body}")
+        return "\n\n".join(parts) + "\n"
+
+    @classmethod
+    def from_toml(cls, text: str) -> LearnerConfig:
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError("<root>", f"not valid TOML: {exc}") from exc
+        return cls.from_dict(data)
+
+    @classmethod
+    def load(cls, path: str | Path) -> LearnerConfig:
+        """Read a ``.toml`` or ``.json`` file."""
+        p = Path(path)
+        try:
+            text = p.read_text(encoding="utf-8")
+        except OSError as exc:
+            raise ConfigError("<file>", f"cannot read {p}: {exc.strerror}") from exc
+        if p.suffix.lower() == ".json":
+            return cls.from_json(text)
+        return cls.from_toml(text)
+
+    # -- validation --------------------------------------------------------------------------
+
+    def validate(self) -> None:
+        """Raise ``ConfigError`` for values out of range (types are checked by ``from_dict``)."""
+        _positive(self, "", ["train_every", "rounds_without_discovery", "stage_step_limit"])
+        _positive(self, "", ["min_positive_per_node", "leaf_min_arrivals", "max_node_trajectories"])
+        _positive(self, "", ["buffer_capacity_states", "max_episode_steps", "metrics_every"])
+        _unit_interval(self, "", ["similarity", "leaf_fraction"])
+        if self.max_important_states is not None and self.max_important_states < 1:
+            raise ConfigError("max_important_states", "must be >= 1 or none")
+        _choice(self, "", "exploration", ("ppo", "random"))
+        _choice(self, "", "guidance", ("ff", "none"))
+        r = self.representation
+        _choice(r, "representation.", "kind", ("infonce", "pixels"))
+        _choice(r, "representation.", "positive_pairs", ("augment", "temporal"))
+        _positive(r, "representation.", ["embed_dim", "batch_size"])
+        if r.dim is not None and r.dim < 1:
+            raise ConfigError("representation.dim", "must be >= 1 or none")
+        if r.temperature <= 0:
+            raise ConfigError("representation.temperature", "must be > 0")
+        if r.lr <= 0:
+            raise ConfigError("representation.lr", "must be > 0")
+        if r.steps_per_round < 0 or r.warmup_steps < 0:
+            raise ConfigError("representation.steps_per_round", "steps must be >= 0")
+        i = self.importance
+        _unit_interval(i, "importance.", ["gamma", "kappa", "coverage"])
+        _positive(i, "importance.", ["pairs_per_step", "max_trajectories", "min_positive"])
+        _positive(i, "importance.", ["max_cover_size"])
+        _choice(i, "importance.", "next_rule", ("cover", "importance"))
+        if i.l1_penalty < 0:
+            raise ConfigError("importance.l1_penalty", "must be >= 0 (0 turns it off)")
+        if i.lr <= 0:
+            raise ConfigError("importance.lr", "must be > 0")
+        _unit_interval(self.ff, "ff.", ["gamma", "epsilon_guide"])
+        _positive(self.ff, "ff.", ["batch_size", "target_update_every"])
+
+
+# -- helpers -------------------------------------------------------------------------------
+
+
+def _to_dict(obj: Any) -> Any:
+    if dataclasses.is_dataclass(obj):
+        return {f.name: _to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, tuple):
+        return [_to_dict(x) for x in obj]
+    return obj
+
+
+def _from_dict(cls: type, data: dict[str, Any], prefix: str) -> Any:
+    hints = get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(prefix + unknown[0], f"unknown key (known: {', '.join(sorted(names))})")
+    kwargs = {}
+    for name in names & set(data):
+        kwargs[name] = _coerce(hints[name], data[name], prefix + name)
+    return cls(**kwargs)
+
+
+def _coerce(tp: Any, value: Any, key: str) -> Any:
+    origin = get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ConfigError(key, f"expected a table, got {type(value).__name__}")
+        return _from_dict(tp, value, key + ".")
+    if origin in (typing.Union, types.UnionType):
+        args = get_args(tp)
+        if type(None) in args and (value is None or value in ("none", "null")):
+            return None
+        errors = []
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _coerce(a, value, key)
+            except ConfigError as exc:
+                errors.append(exc.reason)
+        raise ConfigError(key, "; ".join(errors) or "bad value")
+    if origin is Literal:
+        if value not in get_args(tp):
+            choices = ", ".join(repr(a) for a in get_args(tp))
+            raise ConfigError(key, f"must be one of {choices}, got {value!r}")
+        return value
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise ConfigError(key, f"expected a list, got {type(value).__name__}")
+        (elem, *_rest) = get_args(tp)
+        return tuple(_coerce(elem, v, f"{key}[{i}]") for i, v in enumerate(value))
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(key, f"expected true/false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(key, f"expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(key, f"expected a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(key, f"expected a string, got {value!r}")
+        return value
+    return value
+
+
+def _toml_value(v: Any) -> str:
+    if v is None:
+        return '"none"'
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {v!r} as TOML")
+
+
+def _positive(obj: Any, prefix: str, names: list[str]) -> None:
+    for n in names:
+        if getattr(obj, n) < 1:
+            raise ConfigError(prefix + n, f"must be >= 1, got {getattr(obj, n)!r}")
+
+
+def _unit_interval(obj: Any, prefix: str, names: list[str]) -> None:
+    for n in names:
+        v = getattr(obj, n)
+        if not 0.0 <= v <= 1.0:
+            raise ConfigError(prefix + n, f"must lie in [0, 1], got {v!r}")
+
+
+def _choice(obj: Any, prefix: str, name: str, choices: tuple[str, ...]) -> None:
+    v = getattr(obj, name)
+    if v not in choices:
+        raise ConfigError(prefix + name, f"must be one of {', '.join(choices)}, got {v!r}")

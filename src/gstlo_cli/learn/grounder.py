@@ -1,0 +1,809 @@
+"""The loop of Algorithm 1 (Appendix D) over vector environments: grounding subgoals online.
+
+``Grounder(vec_env, tasks, config, seed, observer)`` runs ``B`` parallel episodes per task. Each
+episode (Section IV-B, Fig. 4) first follows the FF heads along the rebuilt FSM's path
+``v0 -> working node`` (arrival at an important state = cosine similarity of ``f_theta`` >=
+``config.similarity``; ``config.stage_step_limit`` steps per stage; on failure the episode goes
+on with ``pi_exp`` and is *not* conditioned on the working node), then uses ``pi_exp`` (GRU,
+recurrent PPO, or uniform random actions) until it ends. Trajectories go to ``B_P`` or ``B_N``
+by their success bit. Every ``T`` completed episodes a training period runs (lines 13-29):
+``f_theta`` by InfoNCE; per task, the trajectories conditioned on its working node are cut at
+the node's state, pre-processed by ``pre_FR`` and used to train ``L_omega`` (eq. 5); states with
+importance >= kappa are discovered (new ones join the shared ``S_I``); then ``F_theta`` (eq. 7, 8).
+``pi_exp`` is updated whenever its rollout holds enough steps (Table I). After ``K`` conditioned
+trajectories without discovery the working node is expanded (lines 30-35).
+
+What the learner reads from the environment: observations, actions it took, the reward and the
+``success`` bit (``info["success"]``, ``info["final_info"]["success"]`` or reward > 0) and the
+ending observation ``info["final_obs"]``. Never ``info["labels"]`` nor ``info["agent_pos"]``:
+all raw infos are handed, untouched, to the optional ``observer`` (the evaluator's side).
+
+Several tasks: one vector environment per task (same map), stepped in turn, so every task gets
+the same number of episodes in parallel; ``S_I``, ``f_theta`` and ``F_theta`` are shared; each
+task has its own rebuilt FSM, ``L_omega`` and ``pi_exp`` (a policy without the task as input
+cannot serve two tasks).
+
+Decisions where the paper is vague are documented on ``LearnerConfig`` fields and here:
+- A node is *next* to the working node by the rule of ``importance.next_states``; the task FSM
+  is used only for its word lengths (a child that completes the task must sit at a depth some
+  word has; a node deeper than the longest word gets no children).
+- A working node is closed (expanded) only when it is stale (K conditioned trajectories without
+  a new next state), has at least ``min_positive_per_node`` conditioned positives, and
+  ``next_states`` names at least one child; it is joined to ``vT`` when at least
+  ``leaf_fraction`` of the episodes that reached its state succeeded right there; it is given up
+  on (``dead_ends``) after ``max_node_trajectories`` conditioned trajectories.
+- Checkpoints: ``state_dict`` holds everything but the episodes in progress (an environment's
+  state cannot be saved in general). After ``load_state_dict`` the next ``run`` resets every
+  environment with a seed derived from the run seed and the number of episodes so far;
+  ``restart_episodes()`` does the same to a running grounder, so an uninterrupted run that calls
+  it at each checkpoint follows exactly the path of a resumed one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from gstlo_cli.learn.buffers import Trajectory, TrajectoryBuffer, choose, sample_transitions
+from gstlo_cli.learn.config import LearnerConfig
+from gstlo_cli.learn.importance import Importance, next_states, select_candidates
+from gstlo_cli.learn.pre_fr import pre_fr
+from gstlo_cli.learn.rebuild import RebuiltFSM
+from gstlo_cli.learn.representation import Representation, unique_rows
+
+MetricsHook = Callable[[dict[str, Any]], None]
+
+
+class Observer:
+    """The evaluator's window on a run (override what you need; every method is a no-op here).
+
+    Episode ids are unique over the whole run (all tasks). State ``t`` of an episode is its
+    ``t``-th observation (0 = the reset observation); a stored trajectory's ``obs[t]`` is that
+    state, and an important state's provenance ``(episode_id, t)`` points at one.
+    """
+
+    def on_reset(self, task: int, episode_ids: np.ndarray, infos: dict) -> None:
+        """Every environment of task ``task`` was reset: state 0 of ``episode_ids[i]``;
+        ``infos`` is the vector env's raw reset info."""
+
+    def on_step(
+        self,
+        task: int,
+        episode_ids: np.ndarray,
+        steps: np.ndarray,
+        ended: np.ndarray,
+        new_episode_ids: np.ndarray,
+        infos: dict,
+    ) -> None:
+        """One vector step of task ``task``: env ``i`` reached state ``steps[i]`` of episode
+        ``episode_ids[i]``; where ``ended[i]`` that was its last state and the returned
+        observation is state 0 of ``new_episode_ids[i]`` (-1 elsewhere). ``infos``: raw."""
+
+    def on_important_state(self, index: int, episode_id: int, t: int, task: int) -> None:
+        """``S_I[index]`` was discovered; its observation is state ``t`` of ``episode_id``."""
+
+
+@dataclass
+class ImportantState:
+    """One entry of ``S_I``: a representative observation and where it came from."""
+
+    index: int
+    obs: np.ndarray
+    """uint8 [H, W, C]."""
+    episode_id: int
+    t: int
+    task: int
+    node: str
+    """The working node it was discovered next to."""
+    env_steps: int
+    """Environment steps when it was discovered."""
+
+
+class _TaskRun:
+    """Per-environment state of the episodes of one task (numpy arrays over the B envs)."""
+
+    def __init__(self, n: int, obs_shape: tuple[int, ...], length: int, max_depth: int) -> None:
+        self.n = n
+        self.obs = np.zeros((n, *obs_shape), dtype=np.uint8)
+        self.ep_obs = np.zeros((n, length + 1, *obs_shape), dtype=np.uint8)
+        self.ep_act = np.zeros((n, length), dtype=np.int64)
+        self.t = np.zeros(n, dtype=np.int64)
+        self.episode_ids = np.zeros(n, dtype=np.int64)
+        self.path = np.zeros((n, max(max_depth, 1)), dtype=np.int64)
+        self.path_len = np.zeros(n, dtype=np.int64)
+        self.stage = np.zeros(n, dtype=np.int64)
+        self.stage_steps = np.zeros(n, dtype=np.int64)
+        self.stage_idx = np.full((n, max(max_depth, 1)), -1, dtype=np.int64)
+        self.failed = np.zeros(n, dtype=bool)
+        self.cond_index = np.full(n, -1, dtype=np.int64)
+        self.node = np.array(["v0"] * n, dtype=object)
+        self.explore_start = np.ones(n, dtype=bool)
+        self.hidden: Any = None
+
+    def grow(self) -> None:
+        length = self.ep_act.shape[1] * 2
+        obs = np.zeros((self.n, length + 1, *self.ep_obs.shape[2:]), dtype=np.uint8)
+        obs[:, : self.ep_obs.shape[1]] = self.ep_obs
+        act = np.zeros((self.n, length), dtype=np.int64)
+        act[:, : self.ep_act.shape[1]] = self.ep_act
+        self.ep_obs, self.ep_act = obs, act
+
+
+class Grounder:
+    """Algorithm 1 over one vector environment per task (see the module docstring)."""
+
+    def __init__(
+        self,
+        vec_env: Any,
+        tasks: Sequence[str],
+        config: LearnerConfig | None = None,
+        seed: int = 0,
+        observer: Observer | None = None,
+    ) -> None:
+        from gstlo_cli.tl import compile_fsm, language, symbols_of
+
+        self.config = cfg = config if config is not None else LearnerConfig()
+        cfg.validate()
+        envs = list(vec_env) if isinstance(vec_env, list | tuple) else [vec_env]
+        tasks = [str(t) for t in tasks]
+        if not tasks:
+            raise ValueError("Grounder: tasks must name at least one formula")
+        if len(envs) != len(tasks):
+            raise ValueError(
+                f"Grounder: one vector environment per task is needed, got {len(envs)} "
+                f"environments for {len(tasks)} tasks"
+            )
+        self.envs = envs
+        self.tasks = tasks
+        self.seed = int(seed)
+        self.observer = observer
+        space = envs[0].single_observation_space
+        if space.dtype != np.uint8 or len(space.shape) != 3:
+            raise ValueError(
+                f"Grounder: observations must be uint8 images [H, W, C], got {space.dtype} "
+                f"{space.shape}"
+            )
+        self.obs_shape = tuple(int(x) for x in space.shape)
+        self.n_actions = int(envs[0].single_action_space.n)
+        for k, e in enumerate(envs):
+            if tuple(e.single_observation_space.shape) != self.obs_shape:
+                raise ValueError(f"Grounder: environment {k} has another observation shape")
+            if int(e.single_action_space.n) != self.n_actions:
+                raise ValueError(f"Grounder: environment {k} has another action space")
+        self.task_fsms = [compile_fsm(t) for t in tasks]
+        self.symbols = tuple(sorted({s for f in self.task_fsms for s in symbols_of(f)}))
+        self.word_lengths = [sorted({len(w) for w in language(f)}) for f in self.task_fsms]
+        self.max_depth = max(max(w) for w in self.word_lengths)
+        self.n_heads = cfg.max_important_states or len(self.symbols) + 2
+
+        self.rng = np.random.default_rng(self.seed)
+        torch.manual_seed(self.seed)
+        device = cfg.device
+        self.representation = Representation(self.obs_shape, cfg.representation, device, self.seed)
+        from gstlo_cli.learn.first_occupancy import FirstOccupancy
+
+        ff_cfg = dataclasses.replace(cfg.ff, max_heads=self.n_heads)
+        self.ff = FirstOccupancy(self.obs_shape, self.n_actions, ff_cfg, device, self.seed + 1)
+        self.explorers: list[Any] = []
+        if cfg.exploration == "ppo":
+            from gstlo_cli.learn.exploration import RecurrentPPO
+
+            for k in range(len(tasks)):
+                self.explorers.append(
+                    RecurrentPPO(
+                        self.obs_shape, self.n_actions, cfg.ppo, device, self.seed + 10 + k
+                    )
+                )
+        self.importance = [
+            Importance(self.representation.dim, cfg.importance, seed=self.seed + 100 + k)
+            for k in range(len(tasks))
+        ]
+        self.rebuilt = [RebuiltFSM(cfg.rounds_without_discovery) for _ in tasks]
+        self.positive = TrajectoryBuffer(cfg.buffer_capacity_states)
+        self.negative = TrajectoryBuffer(cfg.buffer_capacity_states)
+        self.S_I: list[ImportantState] = []
+        self._si_emb = np.zeros((0, self.representation.dim), dtype=np.float32)
+        self.env_steps = 0
+        self.episodes = 0
+        self.rounds = 0
+        self._next_episode_id = 0
+        self._since_round = 0
+        self._since_metrics = 0
+        self._recent = [deque(maxlen=100) for _ in tasks]
+        self._node_stats = [{"arrivals": 0, "leaf_hits": 0, "positives": 0} for _ in tasks]
+        self._losses: dict[str, float] = {}
+        self._runs: list[_TaskRun] | None = None
+        self._wall = 0.0
+        self.log: list[dict[str, Any]] = []
+        """Discovery / expansion events in order (JSON-able)."""
+
+    # -- public views --------------------------------------------------------------------------
+
+    @property
+    def important_states(self) -> list[dict[str, Any]]:
+        """``S_I`` in order: ``{"index", "obs" (uint8 [H,W,C]), "embedding" (float [d]),
+        "episode_id", "t", "task", "node", "env_steps"}``."""
+        return [
+            {**dataclasses.asdict(s), "embedding": self._si_emb[s.index].copy()} for s in self.S_I
+        ]
+
+    @property
+    def rebuilt_fsms(self) -> list[Any]:
+        """One ``networkx.DiGraph`` per task (nodes carry ``state`` = index into ``S_I``)."""
+        return [r.graph for r in self.rebuilt]
+
+    @property
+    def working_node(self) -> list[str | None]:
+        """The working node of each task's rebuilt FSM (None once fully rebuilt)."""
+        return [r.working_node for r in self.rebuilt]
+
+    @property
+    def frontier(self) -> list[list[str]]:
+        return [list(r.frontier) for r in self.rebuilt]
+
+    @property
+    def done(self) -> bool:
+        """Every task's rebuilt FSM is fully rebuilt (empty frontier)."""
+        return all(r.done for r in self.rebuilt)
+
+    @property
+    def success_rate(self) -> float:
+        """Success over the last (up to) 100 episodes of each task, pooled."""
+        bits = [b for d in self._recent for b in d]
+        return float(np.mean(bits)) if bits else 0.0
+
+    @property
+    def losses(self) -> dict[str, float]:
+        return dict(self._losses)
+
+    def embed(self, obs: np.ndarray) -> np.ndarray:
+        """``f_theta(obs)``: unit vectors [N, d] (for the labeling function and evaluators)."""
+        return self.representation.embed(np.asarray(obs, dtype=np.uint8))
+
+    def metrics(self) -> dict[str, Any]:
+        """The numbers the metrics hook receives (JSON-able)."""
+        return {
+            "env_steps": self.env_steps,
+            "episodes": self.episodes,
+            "rounds": self.rounds,
+            "success_rate": self.success_rate,
+            "important_states": len(self.S_I),
+            "working_node": self.working_node,
+            "frontier": [len(f) for f in self.frontier],
+            "done": self.done,
+            "wall_seconds": self._wall,
+            **self._losses,
+        }
+
+    # -- the loop ------------------------------------------------------------------------------
+
+    def run(
+        self,
+        max_env_steps: int,
+        on_metrics: MetricsHook | None = None,
+        should_stop: Callable[[], bool] | None = None,
+    ) -> dict[str, Any]:
+        """Run until ``env_steps >= max_env_steps`` (a total, not an increment), every task is
+        fully rebuilt, or ``should_stop()`` is true (checked every vector step). Returns
+        ``metrics()``. ``on_metrics`` is called every ``config.metrics_every`` env steps."""
+        start = time.perf_counter()
+        if self._runs is None:
+            self._reset_all()
+        try:
+            while self.env_steps < max_env_steps and not self.done:
+                if should_stop is not None and should_stop():
+                    break
+                for k in range(len(self.tasks)):
+                    self._step_task(k)
+                if self._since_round >= self.config.train_every:
+                    self._since_round = 0
+                    self._train_round()
+                if on_metrics is not None and self._since_metrics >= self.config.metrics_every:
+                    self._since_metrics = 0
+                    self._wall += time.perf_counter() - start
+                    start = time.perf_counter()
+                    on_metrics(self.metrics())
+        finally:
+            self._wall += time.perf_counter() - start
+        return self.metrics()
+
+    def restart_episodes(self) -> None:
+        """Abandon the episodes in progress and reset every environment (see module docstring)."""
+        self._runs = None
+
+    def _reset_all(self) -> None:
+        cfg = self.config
+        self._runs = []
+        for k, env in enumerate(self.envs):
+            seed = int(self.seed * 1_000_003 + self._next_episode_id * 7 + k) % (2**31 - 1)
+            obs, infos = env.reset(seed=seed)
+            run = _TaskRun(env.num_envs, self.obs_shape, cfg.max_episode_steps, self.max_depth)
+            run.obs[:] = obs
+            ids = self._new_ids(env.num_envs)
+            self._start_episodes(k, run, np.ones(env.num_envs, dtype=bool), ids, obs)
+            if self.explorers:
+                run.hidden = self.explorers[k].initial_state(env.num_envs)
+            self._runs.append(run)
+            if self.observer is not None:
+                self.observer.on_reset(k, ids.copy(), infos)
+
+    def _new_ids(self, n: int) -> np.ndarray:
+        ids = np.arange(self._next_episode_id, self._next_episode_id + n, dtype=np.int64)
+        self._next_episode_id += n
+        return ids
+
+    def _start_episodes(
+        self, k: int, run: _TaskRun, mask: np.ndarray, ids: np.ndarray, obs: np.ndarray
+    ) -> None:
+        fsm = self.rebuilt[k]
+        node = fsm.working_node if fsm.working_node is not None else "v0"
+        path = fsm.path_states(node) if node != "v0" else []
+        run.episode_ids[mask] = ids
+        run.t[mask] = 0
+        run.ep_obs[mask, 0] = obs[mask]
+        run.path[mask] = 0
+        if path:
+            run.path[np.ix_(mask, np.arange(len(path)))] = np.asarray(path)
+        run.path_len[mask] = len(path)
+        run.stage[mask] = 0
+        run.stage_steps[mask] = 0
+        run.stage_idx[mask] = -1
+        run.failed[mask] = False
+        run.cond_index[mask] = 0 if not path else -1
+        run.node[mask] = node
+        run.explore_start[mask] = True
+
+    def _guided(self, run: _TaskRun) -> np.ndarray:
+        return (run.stage < run.path_len) & ~run.failed
+
+    def _step_task(self, k: int) -> None:
+        cfg = self.config
+        run = self._runs[k]
+        env = self.envs[k]
+        n = run.n
+        guided = self._guided(run) if cfg.guidance == "ff" else np.zeros(n, dtype=bool)
+        actions = np.zeros(n, dtype=np.int64)
+        if guided.any():
+            heads = run.path[np.flatnonzero(guided), run.stage[guided]]
+            actions[guided] = self.ff.act(
+                run.obs[guided], heads, epsilon=cfg.ff.epsilon_guide, rng=self.rng
+            )
+        explore = ~guided
+        ppo = self.explorers[k] if self.explorers else None
+        if ppo is not None:
+            ppo_actions, run.hidden = ppo.act(run.obs, run.hidden, run.explore_start & explore)
+            actions[explore] = ppo_actions[explore]
+        else:
+            random_actions = self.rng.integers(0, self.n_actions, size=n)
+            actions[explore] = random_actions[explore]
+        run.explore_start[explore] = False
+
+        next_obs, rewards, term, trunc, infos = env.step(actions)
+        ended = np.asarray(term, dtype=bool) | np.asarray(trunc, dtype=bool)
+        success = _success_bits(rewards, infos, ended)
+        reached = np.array(next_obs, dtype=np.uint8, copy=True)
+        if ended.any():
+            reached[ended] = _final_obs(infos, ended, next_obs)
+
+        if run.t.max() + 1 >= run.ep_act.shape[1]:
+            run.grow()
+        rows = np.arange(n)
+        run.ep_act[rows, run.t] = actions
+        run.t += 1
+        run.ep_obs[rows, run.t] = reached
+        if ppo is not None:
+            ppo.store(
+                actions,
+                np.where(success, cfg.success_reward, 0.0).astype(np.float32),
+                ended,
+                explore,
+            )
+        self._advance_stages(run, reached, guided if cfg.guidance == "ff" else None)
+
+        new_ids = np.full(n, -1, dtype=np.int64)
+        if ended.any():
+            new_ids[ended] = self._new_ids(int(ended.sum()))
+        if self.observer is not None:
+            self.observer.on_step(k, run.episode_ids.copy(), run.t.copy(), ended, new_ids, infos)
+        for i in np.flatnonzero(ended):
+            self._finish(k, run, int(i), bool(success[i]))
+        if ended.any():
+            self._start_episodes(k, run, ended, new_ids[ended], next_obs)
+        run.obs[:] = next_obs
+        self.env_steps += n
+        self._since_metrics += n
+        if ppo is not None and ppo.ready():
+            self._losses.update(ppo.update(run.obs, run.hidden))
+
+    def _advance_stages(
+        self, run: _TaskRun, reached: np.ndarray, guided: np.ndarray | None
+    ) -> None:
+        """Detect arrival at the current stage's important state (cosine similarity >= kappa)."""
+        cfg = self.config
+        active = (run.stage < run.path_len) & ~run.failed
+        if not active.any() or not len(self.S_I):
+            return
+        idx = np.flatnonzero(active)
+        z = self.representation.embed(reached[idx])
+        target = self._si_emb[run.path[idx, run.stage[idx]]]
+        hit = np.einsum("nd,nd->n", z, target) >= cfg.similarity
+        arrived = idx[hit]
+        run.stage_idx[arrived, run.stage[arrived]] = run.t[arrived]
+        run.stage[arrived] += 1
+        run.stage_steps[idx[~hit]] += 1
+        run.stage_steps[arrived] = 0
+        done_path = arrived[run.stage[arrived] >= run.path_len[arrived]]
+        run.cond_index[done_path] = run.t[done_path]
+        run.explore_start[done_path] = True
+        if guided is not None:
+            late = idx[~hit][run.stage_steps[idx[~hit]] > cfg.stage_step_limit]
+            run.failed[late] = True
+            run.explore_start[late] = True
+
+    def _finish(self, k: int, run: _TaskRun, i: int, success: bool) -> None:
+        t = int(run.t[i])
+        cond = int(run.cond_index[i])
+        plen = int(run.path_len[i])
+        traj = Trajectory(
+            obs=run.ep_obs[i, : t + 1].copy(),
+            actions=run.ep_act[i, :t].copy(),
+            success=success,
+            task=k,
+            node=str(run.node[i]),
+            cond_index=cond,
+            episode_id=int(run.episode_ids[i]),
+            stage_indices=run.stage_idx[i, :plen].copy(),
+        )
+        (self.positive if success else self.negative).add(traj)
+        self.episodes += 1
+        self._since_round += 1
+        self._recent[k].append(success)
+        fsm = self.rebuilt[k]
+        if traj.node == fsm.working_node and traj.conditioned:
+            fsm.record_trajectories(1)
+            stats = self._node_stats[k]
+            stats["positives"] += int(success)
+            if plen > 0:
+                stats["arrivals"] += 1
+                stats["leaf_hits"] += int(success and cond == t)
+
+    # -- training period (Algorithm 1, lines 13-35) -------------------------------------------
+
+    def _all_trajectories(self) -> list[Trajectory]:
+        return list(self.positive) + list(self.negative)
+
+    def _train_round(self) -> None:
+        cfg = self.config
+        self.rounds += 1
+        trajs = self._all_trajectories()
+        if not trajs:
+            return
+        if self.representation.trainable:
+            steps = cfg.representation.steps_per_round
+            if self.representation.n_updates == 0:
+                steps += cfg.representation.warmup_steps
+            for _ in range(steps):
+                obs, _, nxt = sample_transitions(trajs, cfg.representation.batch_size, self.rng)
+                self._losses.update(self.representation.update(obs, nxt))
+            self._refresh_si()
+        for k in range(len(self.tasks)):
+            if self.rebuilt[k].working_node is not None:
+                self._discover(k)
+        if self.S_I:
+            for _ in range(cfg.ff.updates_per_round):
+                self._ff_step(trajs)
+
+    def _refresh_si(self) -> None:
+        if self.S_I:
+            self._si_emb = self.representation.embed(np.stack([s.obs for s in self.S_I]))
+
+    def _discover(self, k: int) -> None:
+        cfg = self.config
+        icfg = cfg.importance
+        fsm = self.rebuilt[k]
+        node = fsm.working_node
+        pos_all = self.positive.select(task=k, node=node, conditioned=True)
+        neg_all = self.negative.select(task=k, node=node, conditioned=True)
+        stats = self._node_stats[k]
+        depth = fsm.depth(node) if node != "v0" else 0
+        # Leaf test: episodes succeed right at the node's own important state.
+        if (
+            node != "v0"
+            and stats["arrivals"] >= cfg.leaf_min_arrivals
+            and stats["leaf_hits"] >= cfg.leaf_fraction * stats["arrivals"]
+            and depth in self.word_lengths[k]
+        ):
+            self._event(k, "leaf", node=node, arrivals=stats["arrivals"])
+            fsm.close_as_leaf(self.rng)
+            self._new_working_node(k)
+            return
+        if len(pos_all) >= icfg.min_positive and neg_all:
+            pos = choose(pos_all, icfg.max_trajectories, self.rng)
+            neg = choose(neg_all, icfg.max_trajectories, self.rng)
+            table, table_src, ids = self._table(pos + neg)
+            start = None
+            if node != "v0":
+                start = self._si_emb[int(fsm.graph.nodes[node]["state"])]
+            segs = [pre_fr(table[i], start, cfg.similarity, cfg.pre_fr) for i in ids]
+            pos_segs = [ids[j][s] for j in range(len(pos)) for s in segs[j]]
+            neg_segs = [ids[j][s] for j in range(len(pos), len(ids)) for s in segs[j]]
+            imp = self.importance[k]
+            self._losses.update(imp.train(table, pos_segs, neg_segs, self.rng))
+            in_pos = np.unique(np.concatenate(pos_segs)) if pos_segs else np.zeros(0, np.int64)
+            values = imp.values(table[in_pos])
+            exclude = self._si_emb[fsm.path_states(node)] if node != "v0" else None
+            chosen = in_pos[
+                select_candidates(
+                    table[in_pos], values, icfg.kappa, cfg.similarity, exclude=exclude
+                )
+            ]
+            found = [self._add_important(k, node, table, table_src, int(r)) for r in chosen]
+            found = [f for f in found if f is not None]
+            if fsm.record_discovery(found):
+                self._event(k, "discovered", node=node, states=found)
+        if fsm.working_node is None:
+            return
+        # Expansion (lines 30-35).
+        if fsm.stale and stats["positives"] >= cfg.min_positive_per_node:
+            cand = fsm.discovered.get(node, [])
+            if cand and depth < self.max_depth:
+                cuts = [
+                    self.representation.embed_unique(t.obs[t.cond_index :])
+                    for t in choose(pos_all, 4 * icfg.max_trajectories, self.rng)
+                ]
+                decision = next_states(
+                    self._si_emb[cand],
+                    cuts,
+                    cfg.similarity,
+                    icfg,
+                    completing_allowed=(depth + 1) in self.word_lengths[k],
+                    continuing_allowed=any(w > depth + 1 for w in self.word_lengths[k]),
+                )
+                if decision.next:
+                    children = [cand[j] for j in decision.next]
+                    names = fsm.expand(children, self.rng)
+                    self._event(
+                        k,
+                        "expanded",
+                        node=node,
+                        children=names,
+                        states=children,
+                        coverage=decision.coverage,
+                        completing=decision.completing,
+                    )
+                    self._new_working_node(k)
+                    return
+        if fsm.conditioned_count >= cfg.max_node_trajectories:
+            self._event(k, "dead_end", node=node)
+            fsm.close_dead_end(self.rng)
+            self._new_working_node(k)
+
+    def _new_working_node(self, k: int) -> None:
+        self._node_stats[k] = {"arrivals": 0, "leaf_hits": 0, "positives": 0}
+        if self.config.importance.reset_per_node:
+            self.importance[k].reset()
+        if self.rebuilt[k].working_node is not None:
+            self._event(k, "working_node", node=self.rebuilt[k].working_node)
+
+    def _event(self, k: int, kind: str, **data: Any) -> None:
+        self.log.append(
+            {"event": kind, "task": k, "env_steps": self.env_steps, "episodes": self.episodes}
+            | {key: _jsonable(v) for key, v in data.items()}
+        )
+
+    def _table(
+        self, trajs: list[Trajectory]
+    ) -> tuple[np.ndarray, list[tuple[int, int]], list[np.ndarray]]:
+        """Distinct states of the cut trajectories (from ``cond_index`` on): embeddings [U, d],
+        the source ``(trajectory number, index in its obs)`` of each, and per trajectory its
+        row ids (in time order)."""
+        cuts = [t.obs[t.cond_index :] for t in trajs]
+        lengths = np.array([len(c) for c in cuts])
+        allobs = np.concatenate(cuts)
+        first, inverse = unique_rows(allobs)
+        table = self.representation.embed(allobs[first])
+        offsets = np.concatenate([[0], np.cumsum(lengths)])
+        owner = np.searchsorted(offsets, first, side="right") - 1
+        src = [(int(o), int(f - offsets[o])) for o, f in zip(owner, first, strict=True)]
+        ids = [inverse[offsets[j] : offsets[j + 1]] for j in range(len(cuts))]
+        self._table_trajs = trajs
+        return table, src, ids
+
+    def _add_important(
+        self, k: int, node: str, table: np.ndarray, src: list[tuple[int, int]], row: int
+    ) -> int | None:
+        """Index of the candidate in ``S_I``; added when no existing state is similar."""
+        z = table[row]
+        if len(self._si_emb):
+            sims = self._si_emb @ z
+            best = int(np.argmax(sims))
+            if sims[best] >= self.config.similarity:
+                return best
+        if len(self.S_I) >= self.n_heads:
+            self._event(k, "S_I_full", node=node)
+            return None
+        j, local = src[row]
+        traj = self._table_trajs[j]
+        t = traj.cond_index + local
+        entry = ImportantState(
+            index=len(self.S_I),
+            obs=traj.obs[t].copy(),
+            episode_id=traj.episode_id,
+            t=int(t),
+            task=k,
+            node=node,
+            env_steps=self.env_steps,
+        )
+        self.S_I.append(entry)
+        self._si_emb = np.concatenate([self._si_emb, z[None].astype(np.float32)])
+        if self.observer is not None:
+            self.observer.on_important_state(entry.index, entry.episode_id, entry.t, k)
+        return entry.index
+
+    def _ff_step(self, trajs: list[Trajectory]) -> None:
+        cfg = self.config
+        obs, act, nxt = sample_transitions(trajs, cfg.ff.batch_size, self.rng)
+        both = self.representation.embed_unique(np.concatenate([obs, nxt]))
+        sims = both @ self._si_emb.T >= cfg.similarity
+        bits = np.zeros((len(both), self.n_heads), dtype=bool)
+        bits[:, : sims.shape[1]] = sims
+        n = len(obs)
+        out = self.ff.update(
+            obs,
+            act,
+            nxt,
+            bits[:n],
+            np.zeros(n, dtype=bool),
+            len(self.S_I),
+            next_reached=bits[n:],
+        )
+        self._losses.update(out)
+
+    # -- checkpoints -----------------------------------------------------------------------
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything of the learner but the episodes in progress; tensors and JSON-able values
+        only, loadable with ``torch.load(..., weights_only=True)``."""
+        meta = {
+            "config": self.config.to_dict(),
+            "tasks": list(self.tasks),
+            "seed": self.seed,
+            "env_steps": self.env_steps,
+            "episodes": self.episodes,
+            "rounds": self.rounds,
+            "next_episode_id": self._next_episode_id,
+            "since_round": self._since_round,
+            "since_metrics": self._since_metrics,
+            "recent": [list(map(bool, d)) for d in self._recent],
+            "node_stats": [dict(s) for s in self._node_stats],
+            "losses": dict(self._losses),
+            "rebuilt": [r.to_json() for r in self.rebuilt],
+            "important_states": [
+                {k: v for k, v in dataclasses.asdict(s).items() if k != "obs"} for s in self.S_I
+            ],
+            "rng": self.rng.bit_generator.state,
+            "wall_seconds": self._wall,
+            "log": list(self.log),
+        }
+        return {
+            "meta": meta,
+            "si_obs": torch.from_numpy(np.stack([s.obs for s in self.S_I]))
+            if self.S_I
+            else torch.zeros((0, *self.obs_shape), dtype=torch.uint8),
+            "representation": self.representation.state_dict(),
+            "ff": self.ff.state_dict(),
+            "importance": [imp.state_dict() for imp in self.importance],
+            "explorers": [p.state_dict() for p in self.explorers],
+            "positive": _tensors(self.positive.state_dict()),
+            "negative": _tensors(self.negative.state_dict()),
+            "torch_rng": torch.get_rng_state(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore ``state_dict``; the next ``run`` starts fresh episodes (module docstring)."""
+        meta = state["meta"]
+        if list(meta["tasks"]) != list(self.tasks):
+            raise ValueError(
+                f"Grounder.load_state_dict: checkpoint tasks {meta['tasks']} differ from "
+                f"{self.tasks}"
+            )
+        self.env_steps = int(meta["env_steps"])
+        self.episodes = int(meta["episodes"])
+        self.rounds = int(meta["rounds"])
+        self._next_episode_id = int(meta["next_episode_id"])
+        self._since_round = int(meta["since_round"])
+        self._since_metrics = int(meta["since_metrics"])
+        self._recent = [deque(d, maxlen=100) for d in meta["recent"]]
+        self._node_stats = [dict(s) for s in meta["node_stats"]]
+        self._losses = dict(meta["losses"])
+        self.rebuilt = [RebuiltFSM.from_json(r) for r in meta["rebuilt"]]
+        si_obs = state["si_obs"].numpy()
+        self.S_I = [
+            ImportantState(obs=si_obs[i].copy(), **d)
+            for i, d in enumerate(meta["important_states"])
+        ]
+        self.rng.bit_generator.state = meta["rng"]
+        self._wall = float(meta["wall_seconds"])
+        self.log = list(meta["log"])
+        self.representation.load_state_dict(state["representation"])
+        self.ff.load_state_dict(state["ff"])
+        for imp, s in zip(self.importance, state["importance"], strict=True):
+            imp.load_state_dict(s)
+        for p, s in zip(self.explorers, state["explorers"], strict=True):
+            p.load_state_dict(s)
+        self.positive.load_state_dict(_arrays(state["positive"]))
+        self.negative.load_state_dict(_arrays(state["negative"]))
+        torch.set_rng_state(state["torch_rng"])
+        self._si_emb = np.zeros((0, self.representation.dim), dtype=np.float32)
+        self._refresh_si()
+        self._runs = None
+
+
+# -- helpers --------------------------------------------------------------------------------
+
+
+def _success_bits(rewards: Any, infos: dict, ended: np.ndarray) -> np.ndarray:
+    """The success bit of each env's step: reward > 0, ``info["success"]``, or (gymnasium's
+    SyncVectorEnv, where the step info of an ended episode moves) ``final_info["success"]``."""
+    bits = np.asarray(rewards, dtype=np.float64) > 0
+    if "success" in infos:
+        s = np.asarray(infos["success"], dtype=bool)
+        mask = np.asarray(infos.get("_success", np.ones_like(s)), dtype=bool)
+        bits |= s & mask
+    fi = infos.get("final_info")
+    if isinstance(fi, dict) and "success" in fi:
+        s = np.asarray(fi["success"], dtype=bool)
+        mask = np.asarray(fi.get("_success", np.ones_like(s)), dtype=bool)
+        bits |= s & mask & ended
+    return bits
+
+
+def _final_obs(infos: dict, ended: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
+    """The last observation of each ended episode (``info["final_obs"]``), [n_ended, H, W, C]."""
+    if "final_obs" not in infos:
+        raise ValueError(
+            "Grounder: the vector environment must use autoreset mode SAME_STEP and report the "
+            "ending observation in info['final_obs']"
+        )
+    fo = infos["final_obs"]
+    idx = np.flatnonzero(ended)
+    if isinstance(fo, np.ndarray) and fo.dtype != object:
+        return fo[idx]
+    return np.stack([np.asarray(fo[i], dtype=np.uint8) for i in idx])
+
+
+def _tensors(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        return torch.from_numpy(np.ascontiguousarray(obj))
+    if isinstance(obj, dict):
+        return {k: _tensors(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_tensors(v) for v in obj]
+    return obj
+
+
+def _arrays(obj: Any) -> Any:
+    if isinstance(obj, torch.Tensor):
+        return obj.numpy()
+    if isinstance(obj, dict):
+        return {k: _arrays(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_arrays(v) for v in obj]
+    return obj
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, np.integer):
+        return int(v)
+    if isinstance(v, np.floating):
+        return float(v)
+    if isinstance(v, list | tuple):
+        return [_jsonable(x) for x in v]
+    return v

@@ -1,0 +1,307 @@
+"""Importance function ``L_omega`` and the discovery of important states (Section IV-C1, eq. 5).
+
+``L_omega : R^d -> [0, 1]`` is three fully connected layers of 64 units with a sigmoid output
+(Appendix E), applied to ``f_theta(s)``. The return of a pre-processed segment ``tau~`` (``pre_FR``,
+eq. 6) is ``R(tau~) = sum_t gamma^t L_omega(f_theta(tau~[t]))``, ``t = 1 .. len``. Eq. 5 as
+printed is the probability that a positive segment's return beats a negative one's,
+``exp(R_P) / (exp(R_P) + exp(R_N)) = sigmoid(R_P - R_N)``: it is *maximised*, so the loss here is
+its negative log, ``softplus(R_N - R_P)``, averaged over random (positive, negative) pairs.
+
+Decisions (the paper is silent or the probe of DESIGN.md section 5 showed a need):
+- ``l1_penalty`` (default 0.05, 0 turns it off): ``+ l1_penalty * mean L_omega`` over the states
+  of the batch's table, so only the few states that explain success keep a high importance.
+- Candidates: distinct states of the positive segments with ``L_omega >= kappa`` that are not
+  the working node's own state or an ancestor's; near-duplicates (cosine similarity >=
+  ``similarity``) are merged, keeping the most important.
+- Which candidates come *next* to the working node (``next_rule``):
+  ``"cover"`` (default): a minimal set of candidates such that (at least ``coverage`` of) the
+  positive trajectories visit one of them before their final state; among equally small sets,
+  the one that tends to come first (it occurs before the competitor's last visit most often).
+  Only when no candidate occurs before the end does a candidate that *is* the final state (the
+  subgoal that completes the task) become next, and only where the task's word lengths allow a
+  completion at that depth. ``"importance"``: every candidate is next (the paper's literal rule).
+- ``gamma`` (default 0.99): the paper gives none for eq. 5.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import torch
+from torch import nn
+
+from gstlo_cli.learn.networks import mlp
+from gstlo_cli.learn.pre_fr import _unit
+
+NextRule = Literal["cover", "importance"]
+
+
+@dataclass
+class ImportanceConfig:
+    """Hyperparameters of ``L_omega`` and of the discovery step (Section IV-C1, eq. 5)."""
+
+    hidden_sizes: tuple[int, ...] = (64, 64, 64)
+    """Fully connected layers before the sigmoid output (Appendix E: three of 64)."""
+    gamma: float = 0.99
+    """Discount of the segment returns of eq. 5 / 6 (the paper gives none)."""
+    lr: float = 1e-3
+    """Adam learning rate."""
+    steps_per_round: int = 20
+    """Gradient steps of eq. 5 per training period T (Algorithm 1, line 18)."""
+    pairs_per_step: int = 128
+    """(positive, negative) segment pairs per gradient step."""
+    l1_penalty: float = 0.05
+    """Weight of the L1 penalty on mean importance (DESIGN.md section 5 probe); 0 turns it off."""
+    kappa: float = 0.8
+    """Importance threshold: a state with ``L_omega >= kappa`` is a candidate important state."""
+    max_trajectories: int = 64
+    """Positive and (separately) negative trajectories selected per training period (step 1)."""
+    min_positive: int = 5
+    """Conditioned positive trajectories needed before L_omega is trained at a working node."""
+    next_rule: NextRule = "cover"
+    """How discovered states are judged next to the working node (see module docstring)."""
+    coverage: float = 0.9
+    """Fraction of positive trajectories a "cover" set must reach before their final state."""
+    max_cover_size: int = 3
+    """Largest candidate set tried as a cover (the branching of a node of the task FSM)."""
+    reset_per_node: bool = True
+    """Re-initialise L_omega whenever a new working node is chosen (its targets change)."""
+
+
+class ImportanceNet(nn.Module):
+    """``L_omega``: embeddings [N, d] -> importance [N] in [0, 1]."""
+
+    def __init__(self, dim: int, hidden_sizes: tuple[int, ...] = (64, 64, 64)) -> None:
+        super().__init__()
+        self.body = mlp([dim, *hidden_sizes, 1])
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(self.body(z)).squeeze(-1)
+
+
+def pad_segments(segments: list[np.ndarray]) -> np.ndarray:
+    """int64 [n, max_len] of state ids, -1 where a segment is shorter."""
+    n = len(segments)
+    width = max((len(s) for s in segments), default=0)
+    out = np.full((n, max(width, 1)), -1, dtype=np.int64)
+    for i, s in enumerate(segments):
+        out[i, : len(s)] = s
+    return out
+
+
+class Importance:
+    """``L_omega`` with its optimiser: ``train`` on eq. 5, ``values`` for discovery."""
+
+    def __init__(self, dim: int, config: ImportanceConfig | None = None, seed: int = 0) -> None:
+        self.config = config if config is not None else ImportanceConfig()
+        self.dim = int(dim)
+        self.seed = int(seed)
+        self.n_resets = 0
+        self.reset()
+
+    def reset(self) -> None:
+        """Fresh weights (deterministic in ``seed`` and the number of resets)."""
+        g = torch.Generator().manual_seed(self.seed * 1000 + self.n_resets)
+        self.net = ImportanceNet(self.dim, tuple(self.config.hidden_sizes))
+        with torch.no_grad():
+            for p in self.net.parameters():
+                if p.dim() > 1:
+                    nn.init.kaiming_uniform_(p, a=5**0.5, generator=g)
+                else:
+                    p.uniform_(-0.05, 0.05, generator=g)
+        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=self.config.lr)
+        self.n_resets += 1
+
+    @torch.no_grad()
+    def values(self, embeddings: np.ndarray) -> np.ndarray:
+        """``L_omega(f_theta(s))`` for rows of ``embeddings``: float32 [N]."""
+        if len(embeddings) == 0:
+            return np.zeros(0, dtype=np.float32)
+        return self.net(torch.as_tensor(np.asarray(embeddings, dtype=np.float32))).numpy()
+
+    def train(
+        self,
+        table: np.ndarray,
+        positive: list[np.ndarray],
+        negative: list[np.ndarray],
+        rng: np.random.Generator,
+        steps: int | None = None,
+    ) -> dict[str, float]:
+        """Gradient steps on eq. 5 (maximised; loss ``softplus(R_N - R_P)``) plus the L1 penalty.
+
+        ``table``: float [U, d] embeddings of the distinct states; ``positive`` / ``negative``:
+        pre-processed segments as arrays of row ids into ``table`` (eq. 6 order).
+        """
+        cfg = self.config
+        if not positive or not negative:
+            return {}
+        steps = cfg.steps_per_round if steps is None else steps
+        z = torch.as_tensor(np.asarray(table, dtype=np.float32))
+        pos = torch.as_tensor(pad_segments(positive))
+        neg = torch.as_tensor(pad_segments(negative))
+        disc_p = _discounts(pos, cfg.gamma)
+        disc_n = _discounts(neg, cfg.gamma)
+        loss_v = contrast_v = 0.0
+        for _ in range(steps):
+            ip = torch.as_tensor(rng.integers(0, len(positive), cfg.pairs_per_step))
+            ineg = torch.as_tensor(rng.integers(0, len(negative), cfg.pairs_per_step))
+            imp = self.net(z)  # [U]
+            r_p = (imp[pos[ip].clamp(min=0)] * disc_p[ip]).sum(1)
+            r_n = (imp[neg[ineg].clamp(min=0)] * disc_n[ineg]).sum(1)
+            contrast = nn.functional.softplus(r_n - r_p).mean()
+            loss = contrast + cfg.l1_penalty * imp.mean()
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            self.optimizer.step()
+            loss_v, contrast_v = float(loss.detach()), float(contrast.detach())
+        with torch.no_grad():
+            imp = self.net(z)
+            r_p = (imp[pos.clamp(min=0)] * disc_p).sum(1)
+            r_n = (imp[neg.clamp(min=0)] * disc_n).sum(1)
+            win = float((r_p.mean() > r_n[:, None]).float().mean()) if len(r_n) else 0.0
+        return {
+            "importance_loss": loss_v,
+            "importance_contrast": contrast_v,
+            "importance_mean": float(imp.mean()),
+            "importance_win_rate": win,
+        }
+
+    def state_dict(self) -> dict:
+        return {
+            "net": self.net.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "n_resets": self.n_resets,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.net.load_state_dict(state["net"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.n_resets = int(state["n_resets"])
+
+
+def _discounts(padded: torch.Tensor, gamma: float) -> torch.Tensor:
+    t = torch.arange(1, padded.shape[1] + 1, dtype=torch.float32)
+    return (gamma**t)[None, :] * (padded >= 0).float()
+
+
+def select_candidates(
+    table: np.ndarray,
+    importance: np.ndarray,
+    kappa: float,
+    similarity: float,
+    exclude: np.ndarray | None = None,
+) -> np.ndarray:
+    """Row ids of ``table`` that are candidate important states, most important first.
+
+    A row qualifies when ``importance >= kappa`` and it is not similar (cosine >= ``similarity``)
+    to any row of ``exclude`` (the working node's state and its ancestors') nor to a more
+    important candidate already chosen.
+    """
+    order = np.argsort(-importance, kind="stable")
+    order = order[importance[order] >= kappa]
+    if order.size == 0:
+        return order.astype(np.int64)
+    z = _unit(table[order])
+    ok = np.ones(order.size, dtype=bool)
+    if exclude is not None and len(exclude):
+        ok &= ~((z @ _unit(exclude).T) >= similarity).any(axis=1)
+    sim = z @ z.T >= similarity
+    chosen: list[int] = []
+    for i in range(order.size):
+        if ok[i] and not any(sim[i, j] for j in chosen):
+            chosen.append(i)
+    return order[np.array(chosen, dtype=np.int64)] if chosen else order[:0]
+
+
+@dataclass
+class NextDecision:
+    """Which candidates are next to the working node, and the evidence for it."""
+
+    next: list[int]
+    """Positions (into the candidate list) judged next to the working node."""
+    completing: bool
+    """True when they were chosen because they complete the task (final states)."""
+    coverage: float
+    """Fraction of positive trajectories the chosen set reaches."""
+
+
+def next_states(
+    candidates: np.ndarray,
+    trajectories: list[np.ndarray],
+    similarity: float,
+    config: ImportanceConfig,
+    completing_allowed: bool = True,
+    continuing_allowed: bool = True,
+) -> NextDecision:
+    """Decide which candidates come next to the working node (``next_rule``, module docstring).
+
+    ``candidates``: float [C, d] embeddings; ``trajectories``: embeddings [T_i, d] of the
+    positive trajectories conditioned on the working node, cut where its state was reached.
+    ``completing_allowed`` / ``continuing_allowed``: whether the task's word lengths allow a
+    child at this depth to complete the task / to be followed by more subgoals.
+    """
+    n_c = len(candidates)
+    if n_c == 0 or not trajectories:
+        return NextDecision([], False, 0.0)
+    if config.next_rule == "importance":
+        return NextDecision(list(range(n_c)), False, 1.0)
+    if config.next_rule != "cover":
+        raise ValueError(
+            f"ImportanceConfig.next_rule must be 'cover' or 'importance', got {config.next_rule!r}"
+        )
+    cu = _unit(candidates)
+    n_t = len(trajectories)
+    first = np.full((n_t, n_c), np.inf)
+    last = np.full((n_t, n_c), -np.inf)
+    at_end = np.zeros((n_t, n_c), dtype=bool)
+    for i, z in enumerate(trajectories):
+        hit = _unit(z) @ cu.T >= similarity  # [T, C]
+        at_end[i] = hit[-1]
+        body = hit[1:-1]  # neither the working node's own state nor the final state
+        if body.shape[0]:
+            any_hit = body.any(axis=0)
+            f = body.argmax(axis=0)
+            lst = body.shape[0] - 1 - body[::-1].argmax(axis=0)
+            first[i, any_hit] = f[any_hit] + 1
+            last[i, any_hit] = lst[any_hit] + 1
+    present = np.isfinite(first)
+    if continuing_allowed:
+        for k in range(1, min(config.max_cover_size, n_c) + 1):
+            covers = []
+            for s in itertools.combinations(range(n_c), k):
+                cov = present[:, list(s)].any(axis=1).mean()
+                if cov >= config.coverage:
+                    covers.append((s, float(cov)))
+            if covers:
+                best = _earliest(covers, first, last)
+                return NextDecision(list(best[0]), False, best[1])
+    if completing_allowed:
+        share = at_end.mean(axis=0)
+        ends = [j for j in range(n_c) if share[j] > 0]
+        if ends and at_end[:, ends].any(axis=1).mean() >= config.coverage:
+            return NextDecision(ends, True, float(at_end[:, ends].any(axis=1).mean()))
+    return NextDecision([], False, 0.0)
+
+
+def _earliest(
+    covers: list[tuple[tuple[int, ...], float]], first: np.ndarray, last: np.ndarray
+) -> tuple[tuple[int, ...], float]:
+    """Among equally small covers, the one whose first visit precedes the others' last visit
+    most often (a prerequisite is always visited before what depends on it)."""
+    if len(covers) == 1:
+        return covers[0]
+    scores = []
+    for s, _ in covers:
+        f_s = first[:, list(s)].min(axis=1)
+        score = 0.0
+        for s2, _ in covers:
+            if s2 == s:
+                continue
+            l_o = last[:, list(s2)].max(axis=1)
+            both = np.isfinite(f_s) & np.isfinite(l_o)
+            score += float((f_s[both] < l_o[both]).mean()) if both.any() else 0.0
+        scores.append(score)
+    return covers[int(np.argmax(scores))]

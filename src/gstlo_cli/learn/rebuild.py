@@ -1,0 +1,209 @@
+"""The rebuilt FSM ``M^_phi`` of Section IV-B (Fig. 4, 5; Algorithm 1 lines 2, 6, 30-35).
+
+A tree grown from ``v0``: every other node but ``vT`` carries ``state``, the index of its
+important state in the shared ordered set ``S_I``. The graph has the layout of compiled FSMs
+(``graph["initial"] = "v0"``, ``graph["accepting"] = "vT"``) so matching can compare the two.
+
+- ``frontier``: nodes whose outgoing edges are not fully discovered (initially ``{v0}``).
+- ``working_node``: the frontier node whose conditioned trajectories are being collected.
+- A working node becomes fully discovered when ``K`` more conditioned trajectories bring no new
+  next state (``record_trajectories`` / ``record_discovery``; the grounder also asks for enough
+  evidence first). It then leaves the frontier, its discovered next states become its children
+  (``expand``), which join the frontier, and a new working node is drawn uniformly from the
+  frontier with a numpy Generator.
+- A node whose conditioned trajectories succeed right at its important state is a leaf: it is
+  joined to ``vT`` (``close_as_leaf``).
+- ``close_dead_end``: a node given up on (no evidence after a budget) leaves the frontier with
+  no children; it is listed in ``dead_ends`` so a partial result is visible, never hidden.
+
+Node names are ``n1, n2, ...`` in creation order, so a run with one seed names them the same.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import networkx as nx
+import numpy as np
+
+V0 = "v0"
+VT = "vT"
+
+
+class RebuiltFSM:
+    """The rebuilt FSM of one task with its exploration bookkeeping."""
+
+    def __init__(self, rounds_without_discovery: int = 20) -> None:
+        if rounds_without_discovery < 1:
+            raise ValueError(
+                f"RebuiltFSM: rounds_without_discovery (K) must be >= 1, "
+                f"got {rounds_without_discovery}"
+            )
+        self.K = int(rounds_without_discovery)
+        self.graph = nx.DiGraph(initial=V0, accepting=VT)
+        self.graph.add_node(V0)
+        self.graph.add_node(VT)
+        self.frontier: list[str] = [V0]
+        self.working_node: str | None = V0
+        self.discovered: dict[str, list[int]] = {V0: []}
+        """Important-state indices discovered next to each node while it was working."""
+        self.since_discovery = 0
+        """Conditioned trajectories collected at the working node since its last discovery."""
+        self.conditioned_count = 0
+        """Conditioned trajectories collected at the working node in all."""
+        self.dead_ends: list[str] = []
+        self._next_id = 1
+
+    # -- queries ---------------------------------------------------------------------------
+
+    @property
+    def done(self) -> bool:
+        """Fully rebuilt: the frontier is empty."""
+        return not self.frontier
+
+    def path_to(self, node: str) -> list[str]:
+        """Nodes from ``v0`` (excluded) to ``node`` (included) along the tree."""
+        if node not in self.graph:
+            raise KeyError(f"RebuiltFSM.path_to: no node {node!r}")
+        path: list[str] = []
+        cur = node
+        while cur != V0:
+            path.append(cur)
+            preds = [p for p in self.graph.predecessors(cur)]
+            if len(preds) != 1:
+                raise ValueError(f"RebuiltFSM: node {cur!r} has {len(preds)} parents, not 1")
+            cur = preds[0]
+        return path[::-1]
+
+    def path_states(self, node: str) -> list[int]:
+        """``S_I`` indices of the important states along ``v0 -> node`` (Algorithm 1, line 6)."""
+        return [int(self.graph.nodes[n]["state"]) for n in self.path_to(node)]
+
+    def depth(self, node: str) -> int:
+        return len(self.path_to(node))
+
+    def children(self, node: str) -> list[str]:
+        return [c for c in self.graph.successors(node) if c != VT]
+
+    # -- updates ---------------------------------------------------------------------------
+
+    def record_trajectories(self, n: int) -> None:
+        """``n`` more trajectories conditioned on the working node were collected."""
+        self.since_discovery += int(n)
+        self.conditioned_count += int(n)
+
+    def record_discovery(self, states: list[int]) -> bool:
+        """Note important states discovered next to the working node; True if any is new here."""
+        if self.working_node is None:
+            return False
+        known = self.discovered.setdefault(self.working_node, [])
+        new = [s for s in states if s not in known]
+        known.extend(new)
+        if new:
+            self.since_discovery = 0
+        return bool(new)
+
+    @property
+    def stale(self) -> bool:
+        """K conditioned trajectories without a discovery at the working node (Alg. 1, l. 30)."""
+        return self.since_discovery >= self.K
+
+    def expand(self, next_states: list[int], rng: np.random.Generator) -> list[str]:
+        """The working node is fully discovered: add its children, pick a new working node.
+
+        Returns the names of the new nodes (Algorithm 1, lines 32-34).
+        """
+        node = self._take_working()
+        new = []
+        for s in next_states:
+            name = f"n{self._next_id}"
+            self._next_id += 1
+            self.graph.add_node(name, state=int(s))
+            self.graph.add_edge(node, name)
+            self.discovered[name] = []
+            self.frontier.append(name)
+            new.append(name)
+        self._choose_working(rng)
+        return new
+
+    def close_as_leaf(self, rng: np.random.Generator) -> None:
+        """The working node's trajectories succeed at its own state: join it to ``vT``."""
+        node = self._take_working()
+        if node == V0:
+            raise ValueError("RebuiltFSM: v0 cannot be joined to vT")
+        self.graph.add_edge(node, VT)
+        self._choose_working(rng)
+
+    def close_dead_end(self, rng: np.random.Generator) -> None:
+        """Give up on the working node (no children, not accepting)."""
+        node = self._take_working()
+        self.dead_ends.append(node)
+        self._choose_working(rng)
+
+    def _take_working(self) -> str:
+        if self.working_node is None:
+            raise ValueError("RebuiltFSM: no working node (the FSM is fully rebuilt)")
+        node = self.working_node
+        self.frontier.remove(node)
+        return node
+
+    def _choose_working(self, rng: np.random.Generator) -> None:
+        self.since_discovery = 0
+        self.conditioned_count = 0
+        if self.frontier:
+            self.working_node = self.frontier[int(rng.integers(0, len(self.frontier)))]
+        else:
+            self.working_node = None
+
+    # -- export ----------------------------------------------------------------------------
+
+    def to_json(self) -> dict[str, Any]:
+        """Node-link data plus the exploration state (round-trips through ``from_json``)."""
+        return {
+            "graph": nx.node_link_data(self.graph, edges="edges"),
+            "K": self.K,
+            "frontier": list(self.frontier),
+            "working_node": self.working_node,
+            "discovered": {k: list(v) for k, v in self.discovered.items()},
+            "since_discovery": self.since_discovery,
+            "conditioned_count": self.conditioned_count,
+            "dead_ends": list(self.dead_ends),
+            "next_id": self._next_id,
+        }
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> RebuiltFSM:
+        out = cls(int(data["K"]))
+        out.graph = nx.node_link_graph(data["graph"], directed=True, edges="edges")
+        out.frontier = list(data["frontier"])
+        out.working_node = data["working_node"]
+        out.discovered = {k: [int(x) for x in v] for k, v in data["discovered"].items()}
+        out.since_discovery = int(data["since_discovery"])
+        out.conditioned_count = int(data["conditioned_count"])
+        out.dead_ends = list(data["dead_ends"])
+        out._next_id = int(data["next_id"])
+        return out
+
+    def to_dot(self) -> str:
+        """Graphviz DOT: nodes labelled by their important-state index; frontier dashed,
+        the working node red (as in Fig. 5 of the paper)."""
+        lines = ["digraph rebuilt {", "  rankdir=LR;"]
+        for n, attrs in self.graph.nodes(data=True):
+            label = n if "state" not in attrs else f"{n}\\ns{attrs['state']}"
+            style = []
+            if n in self.frontier:
+                style.append("style=dashed")
+            if n == self.working_node:
+                style.append("color=red")
+            if n == VT:
+                style.append("shape=doublecircle")
+            extra = (", " + ", ".join(style)) if style else ""
+            lines.append(f'  "{n}" [label="{label}"{extra}];')
+        for u, w in self.graph.edges():
+            lines.append(f'  "{u}" -> "{w}";')
+        lines.append("}")
+        return "\n".join(lines) + "\n"
+
+    def dumps(self) -> str:
+        return json.dumps(self.to_json(), sort_keys=True)

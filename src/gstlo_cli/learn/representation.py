@@ -1,0 +1,223 @@
+"""State representation ``f_theta`` trained with InfoNCE (Section IV-C1, Algorithm 1 line 15).
+
+``f_theta`` maps an image to a unit vector of ``dim`` dimensions (64 for letter / room, 256 for
+MiniHack, Appendix E) through the CNN of Appendix E. Cosine similarity of two embeddings is how
+the learner decides that two observations show the same state: in ``pre_FR`` (eq. 6), for the
+features ``phi_d`` of the FF heads (Appendix A) and to tell whether a candidate state is already in
+``S_I``.
+
+Decision (the paper names InfoNCE and nothing else): the positive pair of an anchor is
+``positive_pairs = "augment"`` (default) two views of the same observation, each with independent
+pixel noise of standard deviation ``augment_noise`` (instance discrimination: every other
+observation of the batch is a negative, which is what a similarity threshold needs: distinct
+states far apart, noisy copies of one state together); or ``"temporal"``: the observation and its
+successor in the trajectory (CPC-style; makes neighbouring cells similar, which blurs the
+threshold, kept for comparison). Identical observations drawn twice into one batch are masked
+out of each other's negatives. ``kind = "pixels"`` replaces the network by the normalised,
+centred raw pixels (an ablation: no learned representation).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import torch
+from torch import nn
+
+from gstlo_cli.learn.networks import Arch, ImageEncoder
+
+PositivePairs = Literal["augment", "temporal"]
+RepresentationKind = Literal["infonce", "pixels"]
+
+
+@dataclass
+class RepresentationConfig:
+    """Hyperparameters of ``f_theta`` (Section IV-C1, Appendix E)."""
+
+    kind: RepresentationKind = "infonce"
+    """"infonce": the learned CNN of the paper; "pixels": raw pixels (ablation, no training)."""
+    dim: int | None = None
+    """Embedding size; None picks the paper's: 64 for small (letter/room) images, 256 otherwise."""
+    embed_dim: int = 512
+    """Size of the CNN embedding before the projection to ``dim`` (Appendix E: 512)."""
+    arch: Arch = "auto"
+    """CNN family of Appendix E ("auto" picks by observation size)."""
+    positive_pairs: PositivePairs = "augment"
+    """How InfoNCE positives are made: "augment" (noisy views) or "temporal" (successor)."""
+    augment_noise: float = 0.03
+    """Std of the Gaussian pixel noise of each view, in units of the [0, 1] pixel range."""
+    temperature: float = 0.1
+    """InfoNCE temperature."""
+    lr: float = 3e-4
+    """Adam learning rate."""
+    batch_size: int = 128
+    """Anchors per InfoNCE step, drawn from B_P and B_N."""
+    steps_per_round: int = 2
+    """InfoNCE steps per training period T (Algorithm 1, line 15)."""
+    warmup_steps: int = 150
+    """Extra steps at the first training period, before any similarity is trusted."""
+
+
+def resolve_dim(config: RepresentationConfig, obs_shape: tuple[int, int, int]) -> int:
+    """The embedding size: ``config.dim`` or the paper's 64 (small images) / 256 (MiniHack)."""
+    if config.dim is not None:
+        return int(config.dim)
+    from gstlo_cli.learn.networks import SMALL_CNN_MAX_SIDE
+
+    return 64 if max(obs_shape[:2]) <= SMALL_CNN_MAX_SIDE else 256
+
+
+class RepresentationNet(nn.Module):
+    """CNN of Appendix E, then a linear projection to ``dim``, L2-normalised."""
+
+    def __init__(self, obs_shape: tuple[int, int, int], dim: int, embed_dim: int, arch: Arch):
+        super().__init__()
+        self.encoder = ImageEncoder(obs_shape, embed_dim=embed_dim, arch=arch)
+        self.proj = nn.Linear(embed_dim, dim)
+
+    def forward_float(self, x: torch.Tensor) -> torch.Tensor:
+        """``x``: float images [B, H, W, C] in [0, 1] (already augmented)."""
+        h = self.encoder.head(self.encoder.conv(x.permute(0, 3, 1, 2)))
+        return nn.functional.normalize(self.proj(h), dim=1)
+
+
+def cosine_similarity(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Pairwise cosine similarity of rows: [N, d] x [M, d] -> [N, M] (rows need not be unit)."""
+    a = np.asarray(a, dtype=np.float32)
+    b = np.asarray(b, dtype=np.float32)
+    an = a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-8)
+    bn = b / np.maximum(np.linalg.norm(b, axis=-1, keepdims=True), 1e-8)
+    return an @ bn.T
+
+
+def unique_rows(obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exact-duplicate removal of images: ``(first_index [U], inverse [N])``.
+
+    Only a speed-up (identical inputs give identical embeddings); nothing relies on two views of
+    one state being identical.
+    """
+    flat = np.ascontiguousarray(obs.reshape(obs.shape[0], -1))
+    view = flat.view(np.dtype((np.void, flat.shape[1])))
+    _, first, inverse = np.unique(view.ravel(), return_index=True, return_inverse=True)
+    return first, inverse.ravel()
+
+
+class Representation:
+    """``f_theta`` with its optimiser: ``embed`` (numpy in, unit vectors out) and ``update``."""
+
+    def __init__(
+        self,
+        obs_shape: tuple[int, int, int],
+        config: RepresentationConfig | None = None,
+        device: str | torch.device = "cpu",
+        seed: int = 0,
+    ) -> None:
+        self.config = config = config if config is not None else RepresentationConfig()
+        self.obs_shape = tuple(int(x) for x in obs_shape)
+        self.dim = resolve_dim(config, self.obs_shape)
+        self.device = torch.device(device)
+        self._gen = torch.Generator().manual_seed(int(seed))
+        self.n_updates = 0
+        if config.kind == "pixels":
+            self.net = None
+            self.optimizer = None
+            self.dim = int(np.prod(self.obs_shape))
+            return
+        if config.kind != "infonce":
+            raise ValueError(
+                f"RepresentationConfig.kind must be 'infonce' or 'pixels', got {config.kind!r}"
+            )
+        torch.manual_seed(int(seed))
+        self.net = RepresentationNet(self.obs_shape, self.dim, config.embed_dim, config.arch).to(
+            self.device
+        )
+        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=config.lr)
+
+    @property
+    def trainable(self) -> bool:
+        return self.net is not None
+
+    @torch.no_grad()
+    def embed(self, obs: np.ndarray, batch: int = 4096) -> np.ndarray:
+        """``f_theta(obs)``: float32 [N, dim], unit rows (Section IV-C1)."""
+        obs = np.asarray(obs)
+        if obs.ndim != 4 or tuple(obs.shape[1:]) != self.obs_shape:
+            raise ValueError(
+                f"Representation.embed: expected observations [N, {self.obs_shape}], "
+                f"got {obs.shape}"
+            )
+        if self.net is None:
+            x = obs.reshape(obs.shape[0], -1).astype(np.float32) / 255.0
+            x = x - x.mean(axis=1, keepdims=True)
+            return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-8)
+        out = np.empty((obs.shape[0], self.dim), dtype=np.float32)
+        for i in range(0, obs.shape[0], batch):
+            x = torch.as_tensor(obs[i : i + batch], device=self.device).float() / 255.0
+            out[i : i + batch] = self.net.forward_float(x).cpu().numpy()
+        return out
+
+    def embed_unique(self, obs: np.ndarray) -> np.ndarray:
+        """``embed`` computed once per distinct image (same result, faster on repeated states)."""
+        first, inverse = unique_rows(obs)
+        return self.embed(obs[first])[inverse]
+
+    def _augment(self, x: torch.Tensor) -> torch.Tensor:
+        noise = torch.randn(x.shape, generator=self._gen) * self.config.augment_noise
+        return (x + noise.to(x.device)).clamp(0.0, 1.0)
+
+    def update(self, anchors: np.ndarray, positives: np.ndarray | None = None) -> dict[str, float]:
+        """One InfoNCE step. ``anchors``: uint8 [B, H, W, C]; ``positives``: their temporal
+        successors (required when ``positive_pairs == "temporal"``, ignored otherwise)."""
+        if self.net is None:
+            return {}
+        cfg = self.config
+        a = torch.as_tensor(anchors, device=self.device).float() / 255.0
+        if cfg.positive_pairs == "augment":
+            v1, v2 = self._augment(a), self._augment(a)
+        elif cfg.positive_pairs == "temporal":
+            if positives is None:
+                raise ValueError("Representation.update: temporal positives need `positives`")
+            v1 = a
+            v2 = torch.as_tensor(positives, device=self.device).float() / 255.0
+        else:
+            raise ValueError(
+                "RepresentationConfig.positive_pairs must be 'augment' or 'temporal', "
+                f"got {cfg.positive_pairs!r}"
+            )
+        z1 = self.net.forward_float(v1)
+        z2 = self.net.forward_float(v2)
+        logits = z1 @ z2.T / cfg.temperature
+        # Identical anchors are not negatives of each other.
+        first, inverse = unique_rows(np.asarray(anchors))
+        inv = torch.as_tensor(inverse, device=self.device)
+        same = inv[:, None] == inv[None, :]
+        eye = torch.eye(len(inv), dtype=torch.bool, device=self.device)
+        logits = logits.masked_fill(same & ~eye, float("-inf"))
+        labels = torch.arange(len(inv), device=self.device)
+        loss = 0.5 * (
+            nn.functional.cross_entropy(logits, labels)
+            + nn.functional.cross_entropy(logits.T, labels)
+        )
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        self.n_updates += 1
+        with torch.no_grad():
+            acc = (logits.argmax(dim=1) == labels).float().mean()
+        return {"repr_loss": float(loss.detach()), "repr_acc": float(acc)}
+
+    def state_dict(self) -> dict:
+        out: dict = {"n_updates": self.n_updates, "generator": self._gen.get_state()}
+        if self.net is not None:
+            out["net"] = self.net.state_dict()
+            out["optimizer"] = self.optimizer.state_dict()
+        return out
+
+    def load_state_dict(self, state: dict) -> None:
+        self.n_updates = int(state["n_updates"])
+        self._gen.set_state(state["generator"])
+        if self.net is not None:
+            self.net.load_state_dict(state["net"])
+            self.optimizer.load_state_dict(state["optimizer"])

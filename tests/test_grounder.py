@@ -1,0 +1,229 @@
+"""The loop of Algorithm 1 on a tiny Letter-World-like vector environment written here.
+
+The environment is a small torus grid seen egocentrically (the view rolls so the agent is at the
+centre), letters at fixed cells, a task monitor from ``gstlo_cli.tl`` and the vector-env
+conventions of the team contract (autoreset SAME_STEP, ``info["final_obs"]``, ``labels``,
+``agent_pos``, ``success``). It stands in for ``gstlo_cli.envs`` so these tests do not depend
+on another part being finished.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from gymnasium import spaces
+from gymnasium.vector import VectorEnv, VectorWrapper
+
+from gstlo_cli.learn.config import LearnerConfig
+from gstlo_cli.learn.grounder import Grounder, Observer
+from gstlo_cli.tl import BatchMonitor, compile_fsm
+
+MOVES = np.array([[-1, 0], [1, 0], [0, -1], [0, 1]])
+COLORS = {"a": (255, 0, 0), "b": (0, 255, 0), "c": (0, 0, 255), "d": (255, 255, 0)}
+
+
+class TinyLetterVec(VectorEnv):
+    """``num_envs`` copies of a ``size`` x ``size`` torus with letters at fixed cells."""
+
+    def __init__(
+        self,
+        num_envs: int,
+        task: str,
+        letters: dict[str, tuple[int, int]],
+        size: int = 5,
+        max_steps: int = 40,
+    ) -> None:
+        self.num_envs = num_envs
+        self.size = size
+        self.max_steps = max_steps
+        self.symbols = tuple(sorted(letters))
+        self.letter_at = np.full((size, size), -1, dtype=np.int64)
+        base = np.full((size, size, 3), 40, dtype=np.uint8)
+        for j, s in enumerate(self.symbols):
+            r, c = letters[s]
+            self.letter_at[r, c] = j
+            base[r, c] = COLORS[s]
+        self.base = base
+        self.free = np.argwhere(self.letter_at < 0)
+        self.single_observation_space = spaces.Box(0, 255, (size, size, 3), np.uint8)
+        self.single_action_space = spaces.Discrete(4)
+        self.observation_space = spaces.Box(0, 255, (num_envs, size, size, 3), np.uint8)
+        self.action_space = spaces.MultiDiscrete([4] * num_envs)
+        self.monitor = BatchMonitor(compile_fsm(task), num_envs, symbols=self.symbols)
+        self.pos = np.zeros((num_envs, 2), dtype=np.int64)
+        self.t = np.zeros(num_envs, dtype=np.int64)
+        self.rng = np.random.default_rng(0)
+
+    def _obs(self) -> np.ndarray:
+        c = self.size // 2
+        rows = (np.arange(self.size)[None, :] - c + self.pos[:, :1]) % self.size  # [B, S]
+        cols = (np.arange(self.size)[None, :] - c + self.pos[:, 1:]) % self.size
+        return self.base[rows[:, :, None], cols[:, None, :]]
+
+    def _labels(self) -> np.ndarray:
+        at = self.letter_at[self.pos[:, 0], self.pos[:, 1]]
+        return at[:, None] == np.arange(len(self.symbols))[None, :]
+
+    def _restart(self, mask: np.ndarray) -> None:
+        pick = self.rng.integers(0, len(self.free), size=self.num_envs)
+        self.pos[mask] = self.free[pick[mask]]
+        self.t[mask] = 0
+        self.monitor.reset(self._labels(), mask)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        self._restart(np.ones(self.num_envs, dtype=bool))
+        return self._obs(), {"labels": self._labels(), "agent_pos": self.pos.copy()}
+
+    def step(self, actions):
+        self.pos = (self.pos + MOVES[np.asarray(actions)]) % self.size
+        self.t += 1
+        labels = self._labels()
+        success = self.monitor.step(labels)
+        trunc = (self.t >= self.max_steps) & ~success
+        ended = success | trunc
+        info = {"labels": labels, "agent_pos": self.pos.copy(), "success": success}
+        if ended.any():
+            info["final_obs"] = self._obs()
+            info["_final_obs"] = ended
+            self._restart(ended)
+            info["labels"] = np.where(ended[:, None], self._labels(), labels)
+        reward = np.where(success, 10.0, 0.0)
+        return self._obs(), reward, success, trunc, info
+
+
+class ScrambleLabels(VectorWrapper):
+    """Replaces ``labels`` and ``agent_pos`` by nonsense after the success bit is computed."""
+
+    def __init__(self, env: VectorEnv) -> None:
+        super().__init__(env)
+        self.noise = np.random.default_rng(12345)
+
+    def _scramble(self, info: dict) -> dict:
+        info = dict(info)
+        info["labels"] = self.noise.random(np.shape(info["labels"])) < 0.5
+        info["agent_pos"] = self.noise.integers(-99, 99, size=np.shape(info["agent_pos"]))
+        return info
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        return obs, self._scramble(info)
+
+    def step(self, actions):
+        obs, r, te, tr, info = self.env.step(actions)
+        return obs, r, te, tr, self._scramble(info)
+
+
+class Recorder(Observer):
+    """Keeps the true position of every state the grounder reports (the evaluator's table)."""
+
+    def __init__(self) -> None:
+        self.where: dict[tuple[int, int], tuple[int, int]] = {}
+        self.found: list[tuple[int, int, int]] = []
+
+    def on_reset(self, task, episode_ids, infos):
+        for e, p in zip(episode_ids, infos["agent_pos"], strict=True):
+            self.where[(int(e), 0)] = (int(p[0]), int(p[1]))
+
+    def on_step(self, task, episode_ids, steps, ended, new_episode_ids, infos):
+        # The tiny env reports the position reached before any reset in agent_pos only for
+        # envs that did not end; ended envs' final positions are recovered from final_obs by
+        # the evaluator in real use. Here we record the non-ended ones.
+        for e, t, end, p in zip(episode_ids, steps, ended, infos["agent_pos"], strict=True):
+            if not end:
+                self.where[(int(e), int(t))] = (int(p[0]), int(p[1]))
+
+    def on_important_state(self, index, episode_id, t, task):
+        self.found.append((index, episode_id, t))
+
+
+LETTERS = {"a": (0, 0), "b": (2, 3)}
+
+
+def small_config(**overrides) -> LearnerConfig:
+    cfg = LearnerConfig(
+        exploration="random",
+        rounds_without_discovery=20,
+        min_positive_per_node=8,
+        metrics_every=500,
+        stage_step_limit=20,
+    )
+    cfg.representation.warmup_steps = 60
+    cfg.representation.batch_size = 64
+    cfg.importance.steps_per_round = 10
+    cfg.importance.max_trajectories = 32
+    cfg.ff.updates_per_round = 5
+    cfg.ff.batch_size = 64
+    for k, v in overrides.items():
+        setattr(cfg, k, v)
+    return cfg
+
+
+def make_grounder(task="a;b", seed=0, scramble=False, observer=None, **cfg) -> Grounder:
+    env = TinyLetterVec(8, task, LETTERS)
+    if scramble:
+        env = ScrambleLabels(env)
+    return Grounder(env, [task], small_config(**cfg), seed=seed, observer=observer)
+
+
+def test_label_blindness_identical_learning():
+    torch.set_num_threads(1)
+    runs = []
+    for scramble in (False, True):
+        history = []
+        g = make_grounder(scramble=scramble)
+        g.run(6000, on_metrics=lambda m, h=history: h.append(m))
+        runs.append((history, [s.obs.tobytes() for s in g.S_I], g.log, g.losses))
+    strip = [[{k: v for k, v in m.items() if k != "wall_seconds"} for m in r[0]] for r in runs]
+    assert strip[0] == strip[1]
+    assert runs[0][1] == runs[1][1]
+    assert runs[0][2] == runs[1][2]
+    assert runs[0][3] == runs[1][3]
+    assert len(strip[0]) >= 5 and "importance_loss" in runs[0][3]
+
+
+def test_grounds_a_then_b_on_tiny_world():
+    torch.set_num_threads(1)
+    rec = Recorder()
+    g = make_grounder(observer=rec)
+    g.run(60_000)
+    assert g.done, g.log
+    fsm = g.rebuilt_fsms[0]
+    # v0 -> n(a) -> n(b) -> vT: a chain of two important states.
+    path = [n for n in fsm.successors("v0")]
+    assert len(path) == 1
+    first = path[0]
+    (second,) = [n for n in fsm.successors(first)]
+    assert "vT" in fsm.successors(second)
+    truth = {}
+    for s in g.S_I:
+        center = s.obs[2, 2]
+        truth[s.index] = next((k for k, c in COLORS.items() if tuple(center) == c), None)
+    assert truth[fsm.nodes[first]["state"]] == "a"
+    assert truth[fsm.nodes[second]["state"]] == "b"
+    assert len(rec.found) == len(g.S_I)
+
+
+def test_checkpoint_round_trip_weights_only(tmp_path):
+    torch.set_num_threads(1)
+    g = make_grounder()
+    g.run(3000)
+    g.restart_episodes()
+    path = tmp_path / "ck.pt"
+    torch.save(g.state_dict(), path)
+    g.run(5000)
+    h = make_grounder()
+    h.load_state_dict(torch.load(path, weights_only=True))
+    h.run(5000)
+    assert h.env_steps == g.env_steps
+    assert h.log == g.log
+    assert h.losses == g.losses
+    assert [s.obs.tobytes() for s in h.S_I] == [s.obs.tobytes() for s in g.S_I]
+
+
+def test_bad_input_messages():
+    env = TinyLetterVec(2, "a;b", LETTERS)
+    with pytest.raises(ValueError, match="one vector environment per task"):
+        Grounder(env, ["a;b", "b;a"], small_config())
