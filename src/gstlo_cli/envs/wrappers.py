@@ -68,7 +68,8 @@ class TaskWrapper(gym.Wrapper):
         self.fsm = task_fsm(task)
         self.task = self.fsm.graph.get("formula", str(task))
         available = getattr(env.unwrapped, "symbols", None)
-        check_task_symbols(self.fsm, None if available is None else tuple(available), str(env))
+        where = f"the environment {type(env.unwrapped).__name__}"
+        check_task_symbols(self.fsm, None if available is None else tuple(available), where)
         if max_steps is not None and (isinstance(max_steps, bool) or max_steps < 1):
             raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
         if max_steps is None and env_time_limit(env) is None:
