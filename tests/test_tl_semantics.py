@@ -66,14 +66,10 @@ def formulas(symbols=SYMBOLS, max_leaves=6):
         parts = st.lists(children, min_size=2, max_size=3).map(tuple)
         return st.one_of(parts.map(Then), parts.map(Or), parts.map(And))
 
-    return st.recursive(leaves, extend, max_leaves=max_leaves).filter(
-        lambda f: fsm_size(f) <= 300
-    )
+    return st.recursive(leaves, extend, max_leaves=max_leaves).filter(lambda f: fsm_size(f) <= 300)
 
 
-traces = st.lists(
-    st.frozensets(st.sampled_from(SYMBOLS), max_size=2), min_size=1, max_size=8
-)
+traces = st.lists(st.frozensets(st.sampled_from(SYMBOLS), max_size=2), min_size=1, max_size=8)
 
 
 @settings(max_examples=2500, deadline=None)
@@ -139,7 +135,7 @@ def test_formulas_from_the_grammar_agree_with_the_oracle(text, trace):
 @settings(max_examples=300, deadline=None)
 @given(formulas())
 def test_satisfiable_iff_some_trace_completes(formula):
-    """A formula is satisfiable iff some word without repeats exists; singleton traces witness it."""
+    """Satisfiable iff some word has no repeats; singleton traces witness it."""
     fsm = compile_fsm(formula)
     report = satisfiability(fsm)
     words = language(fsm, satisfiable_only=True)

@@ -22,7 +22,7 @@ err_console = Console(stderr=True, highlight=False)
 
 
 def fail(message: str, code: int = EXIT_BAD_INPUT) -> NoReturn:
-    """Print ``message`` on stderr (markup off, so user text prints as is) and exit with ``code``."""
+    """Print ``message`` on stderr (markup off: user text prints as is); exit with ``code``."""
     err_console.print(f"error: {message}", markup=False, soft_wrap=True)
     raise typer.Exit(code)
 

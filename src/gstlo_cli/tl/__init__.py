@@ -1,7 +1,10 @@
 """The formula language of gstlo: parse -> AST -> FSM; the monitor; the task sampler.
 
 This package imports nothing else of gstlo (DESIGN.md sections 2-3, paper Section III-B).
+The monitor (and with it numpy) loads on first use, so that ``gstlo fsm`` starts fast.
 """
+
+from typing import TYPE_CHECKING
 
 from gstlo_cli.tl.fsm import (
     ACCEPTING,
@@ -16,7 +19,6 @@ from gstlo_cli.tl.fsm import (
     satisfiability,
     symbols_of,
 )
-from gstlo_cli.tl.monitor import BatchMonitor, Monitor, first_completion
 from gstlo_cli.tl.syntax import (
     And,
     Formula,
@@ -54,3 +56,16 @@ __all__ = [
     "satisfiability",
     "symbols_of",
 ]
+
+_LAZY = {"BatchMonitor", "Monitor", "first_completion"}
+
+if TYPE_CHECKING:
+    from gstlo_cli.tl.monitor import BatchMonitor, Monitor, first_completion
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        from gstlo_cli.tl import monitor
+
+        return getattr(monitor, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -32,7 +32,7 @@ class FormulaTooLargeError(ValueError):
 
 
 def fsm_size(formula: Formula) -> int:
-    """Number of subgoal nodes :func:`compile_fsm` would create (exact, computed without building)."""
+    """Number of subgoal nodes :func:`compile_fsm` would create (exact, without building)."""
     if isinstance(formula, Symbol):
         return 1
     assert isinstance(formula, _Nary)

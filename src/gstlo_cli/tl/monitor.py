@@ -71,8 +71,7 @@ class BatchMonitor:
         labels = np.asarray(labels, dtype=bool)
         if labels.shape != (self.batch_size, len(self.symbols)):
             raise ValueError(
-                f"labels must have shape {(self.batch_size, len(self.symbols))}, "
-                f"not {labels.shape}"
+                f"labels must have shape {(self.batch_size, len(self.symbols))}, not {labels.shape}"
             )
         return labels[:, self._sym] & self._has_symbol
 

@@ -173,9 +173,7 @@ def _join_or(items: tuple[str, ...]) -> str:
 
 def _describe_expected(names) -> tuple[str, ...]:
     order = list(_TERMINAL_NAMES)
-    known = sorted(
-        {n for n in names if n in _TERMINAL_NAMES}, key=lambda n: order.index(n)
-    )
+    known = sorted({n for n in names if n in _TERMINAL_NAMES}, key=lambda n: order.index(n))
     return tuple(_TERMINAL_NAMES[n] for n in known)
 
 
@@ -235,7 +233,11 @@ def grammar_text() -> str:
 
 @lru_cache(maxsize=1)
 def _parser() -> Lark:
-    return Lark(grammar_text(), parser="lalr", transformer=_Build(), maybe_placeholders=False)
+    # cache=True keeps the built LALR tables in the temp directory (keyed by the grammar's
+    # hash), which saves most of a command's start-up time.
+    return Lark(
+        grammar_text(), parser="lalr", transformer=_Build(), maybe_placeholders=False, cache=True
+    )
 
 
 def _position_of_end(text: str) -> tuple[int, int]:
