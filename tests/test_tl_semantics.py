@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import itertools
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 from hypothesis import given, settings
@@ -24,7 +24,6 @@ from gstlo_cli.tl import (
     language,
     parse,
     satisfiability,
-    symbols_of,
 )
 from gstlo_cli.tl.syntax import grammar_text
 
@@ -34,7 +33,7 @@ SYMBOLS = ("a", "b", "c", "d")
 def oracle_holds(formula: Formula, trace: tuple[frozenset, ...]) -> bool:
     """tau |= phi, written exactly as Section III-B of the paper defines it."""
 
-    @lru_cache(maxsize=None)
+    @cache
     def holds(node: Formula, i: int, n: int) -> bool:  # the sub-trace s_i..s_n, 0-based
         if isinstance(node, Symbol):
             return n - i + 1 >= 2 and node.name not in trace[i] and node.name in trace[n]
