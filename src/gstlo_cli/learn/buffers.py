@@ -121,7 +121,7 @@ class TrajectoryBuffer:
         return self._n_states
 
     def add(self, traj: Trajectory) -> None:
-        """Append ``traj``, dropping the oldest trajectories while over capacity (never ``traj``)."""
+        """Append ``traj``, dropping the oldest ones while over capacity (never ``traj``)."""
         self._items.append(traj)
         self._n_states += len(traj)
         self.n_added += 1

@@ -175,6 +175,7 @@ class LearnerConfig:
         _positive(i, "importance.", ["pairs_per_step", "max_trajectories", "min_positive"])
         _positive(i, "importance.", ["max_cover_size"])
         _choice(i, "importance.", "next_rule", ("cover", "importance"))
+        _choice(i, "importance.", "discount_by", ("time", "position"))
         if i.l1_penalty < 0:
             raise ConfigError("importance.l1_penalty", "must be >= 0 (0 turns it off)")
         if i.lr <= 0:

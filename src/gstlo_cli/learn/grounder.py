@@ -53,7 +53,12 @@ import torch
 
 from gstlo_cli.learn.buffers import Trajectory, TrajectoryBuffer, choose, sample_transitions
 from gstlo_cli.learn.config import LearnerConfig
-from gstlo_cli.learn.importance import Importance, next_states, select_candidates
+from gstlo_cli.learn.importance import (
+    Importance,
+    next_states,
+    segment_exponents,
+    select_candidates,
+)
 from gstlo_cli.learn.pre_fr import pre_fr
 from gstlo_cli.learn.rebuild import RebuiltFSM
 from gstlo_cli.learn.representation import Representation, unique_rows
@@ -532,11 +537,22 @@ class Grounder:
             if node != "v0":
                 start = self._si_emb[int(fsm.graph.nodes[node]["state"])]
             segs = [pre_fr(table[i], start, cfg.similarity, cfg.pre_fr) for i in ids]
-            pos_segs = [ids[j][s] for j in range(len(pos)) for s in segs[j]]
-            neg_segs = [ids[j][s] for j in range(len(pos), len(ids)) for s in segs[j]]
+            by = icfg.discount_by
+            pos_segs = [
+                (ids[j][s], segment_exponents(s, by)) for j in range(len(pos)) for s in segs[j]
+            ]
+            neg_segs = [
+                (ids[j][s], segment_exponents(s, by))
+                for j in range(len(pos), len(ids))
+                for s in segs[j]
+            ]
             imp = self.importance[k]
             self._losses.update(imp.train(table, pos_segs, neg_segs, self.rng))
-            in_pos = np.unique(np.concatenate(pos_segs)) if pos_segs else np.zeros(0, np.int64)
+            in_pos = (
+                np.unique(np.concatenate([p[0] for p in pos_segs]))
+                if pos_segs
+                else np.zeros(0, np.int64)
+            )
             values = imp.values(table[in_pos])
             exclude = self._si_emb[fsm.path_states(node)] if node != "v0" else None
             chosen = in_pos[

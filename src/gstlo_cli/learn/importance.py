@@ -37,6 +37,7 @@ from gstlo_cli.learn.networks import mlp
 from gstlo_cli.learn.pre_fr import _unit
 
 NextRule = Literal["cover", "importance"]
+DiscountBy = Literal["time", "position"]
 
 
 @dataclass
@@ -47,6 +48,9 @@ class ImportanceConfig:
     """Fully connected layers before the sigmoid output (Appendix E: three of 64)."""
     gamma: float = 0.99
     """Discount of the segment returns of eq. 5 / 6 (the paper gives none)."""
+    discount_by: DiscountBy = "time"
+    """Exponent of gamma for a kept state: "time" since the segment's start (eq. 3 exactly) or
+    "position" in the segment after repeats are removed (eq. 6 / 5 as printed)."""
     lr: float = 1e-3
     """Adam learning rate."""
     steps_per_round: int = 20
@@ -82,14 +86,25 @@ class ImportanceNet(nn.Module):
         return torch.sigmoid(self.body(z)).squeeze(-1)
 
 
-def pad_segments(segments: list[np.ndarray]) -> np.ndarray:
-    """int64 [n, max_len] of state ids, -1 where a segment is shorter."""
+def pad_segments(segments: list[np.ndarray], fill: int = -1) -> np.ndarray:
+    """int64 [n, max_len] of the segments' entries, ``fill`` where a segment is shorter."""
     n = len(segments)
     width = max((len(s) for s in segments), default=0)
-    out = np.full((n, max(width, 1)), -1, dtype=np.int64)
+    out = np.full((n, max(width, 1)), fill, dtype=np.int64)
     for i, s in enumerate(segments):
         out[i, : len(s)] = s
     return out
+
+
+def segment_exponents(segment: np.ndarray, discount_by: DiscountBy) -> np.ndarray:
+    """Exponents ``t`` of ``gamma^t`` for the kept indices of one ``pre_fr`` segment."""
+    if discount_by == "time":
+        return (segment - segment[0] + 1).astype(np.int64) if len(segment) else segment
+    if discount_by == "position":
+        return np.arange(1, len(segment) + 1, dtype=np.int64)
+    raise ValueError(
+        f"ImportanceConfig.discount_by must be 'time' or 'position', got {discount_by!r}"
+    )
 
 
 class Importance:
@@ -112,7 +127,7 @@ class Importance:
                     nn.init.kaiming_uniform_(p, a=5**0.5, generator=g)
                 else:
                     p.uniform_(-0.05, 0.05, generator=g)
-        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=self.config.lr)
+        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=self.config.lr, foreach=True)
         self.n_resets += 1
 
     @torch.no_grad()
@@ -125,25 +140,25 @@ class Importance:
     def train(
         self,
         table: np.ndarray,
-        positive: list[np.ndarray],
-        negative: list[np.ndarray],
+        positive: list[tuple[np.ndarray, np.ndarray]],
+        negative: list[tuple[np.ndarray, np.ndarray]],
         rng: np.random.Generator,
         steps: int | None = None,
     ) -> dict[str, float]:
         """Gradient steps on eq. 5 (maximised; loss ``softplus(R_N - R_P)``) plus the L1 penalty.
 
         ``table``: float [U, d] embeddings of the distinct states; ``positive`` / ``negative``:
-        pre-processed segments as arrays of row ids into ``table`` (eq. 6 order).
+        pre-processed segments as ``(row ids into table, exponents of gamma)`` pairs.
         """
         cfg = self.config
         if not positive or not negative:
             return {}
         steps = cfg.steps_per_round if steps is None else steps
         z = torch.as_tensor(np.asarray(table, dtype=np.float32))
-        pos = torch.as_tensor(pad_segments(positive))
-        neg = torch.as_tensor(pad_segments(negative))
-        disc_p = _discounts(pos, cfg.gamma)
-        disc_n = _discounts(neg, cfg.gamma)
+        pos = torch.as_tensor(pad_segments([p[0] for p in positive]))
+        neg = torch.as_tensor(pad_segments([n[0] for n in negative]))
+        disc_p = _discounts(pos, pad_segments([p[1] for p in positive], 0), cfg.gamma)
+        disc_n = _discounts(neg, pad_segments([n[1] for n in negative], 0), cfg.gamma)
         loss_v = contrast_v = 0.0
         for _ in range(steps):
             ip = torch.as_tensor(rng.integers(0, len(positive), cfg.pairs_per_step))
@@ -182,9 +197,9 @@ class Importance:
         self.n_resets = int(state["n_resets"])
 
 
-def _discounts(padded: torch.Tensor, gamma: float) -> torch.Tensor:
-    t = torch.arange(1, padded.shape[1] + 1, dtype=torch.float32)
-    return (gamma**t)[None, :] * (padded >= 0).float()
+def _discounts(padded: torch.Tensor, exponents: np.ndarray, gamma: float) -> torch.Tensor:
+    t = torch.as_tensor(exponents, dtype=torch.float32)
+    return gamma**t * (padded >= 0).float()
 
 
 def select_candidates(

@@ -9,6 +9,10 @@ embedding of ``s``:
 2. inside each segment every state already seen earlier in that segment is removed, so a state's
    discount ``gamma^t`` is the one of its *first* occupancy (the inner sum of eq. 3).
 
+Segments keep the original indices, so a caller can discount a kept state by its time since the
+segment's start (eq. 3, exactly) or by its position in the shortened segment (eq. 6 as printed,
+which differs once states are removed); ``importance.ImportanceConfig.discount_by`` chooses.
+
 "Same state" is cosine similarity of ``f_theta`` >= ``threshold`` (the paper's replacement of
 the indicator). Segments come back as int arrays of indices into the trajectory.
 

@@ -133,7 +133,7 @@ class Representation:
         self.net = RepresentationNet(self.obs_shape, self.dim, config.embed_dim, config.arch).to(
             self.device
         )
-        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=config.lr)
+        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=config.lr, foreach=True)
 
     @property
     def trainable(self) -> bool:

@@ -1,0 +1,70 @@
+"""B_P / B_N: storage, capacity in observations, selection and reproducible sampling."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gstlo_cli.learn.buffers import Trajectory, TrajectoryBuffer, choose, sample_transitions
+
+
+def traj(length: int, eid: int, success=False, node="v0", cond=0) -> Trajectory:
+    obs = np.full((length, 2, 2, 3), eid % 256, dtype=np.uint8)
+    obs[:, 0, 0, 0] = np.arange(length)
+    return Trajectory(
+        obs=obs,
+        actions=np.arange(length - 1) % 4,
+        success=success,
+        task=0,
+        node=node,
+        cond_index=cond,
+        episode_id=eid,
+    )
+
+
+def test_capacity_drops_oldest_first():
+    buf = TrajectoryBuffer(capacity_states=10)
+    for e in range(4):
+        buf.add(traj(4, e))
+    assert [t.episode_id for t in buf] == [2, 3]
+    assert buf.n_states == 8 and buf.n_added == 4
+    buf.add(traj(30, 9))  # larger than capacity: kept alone
+    assert [t.episode_id for t in buf] == [9]
+
+
+def test_select_by_node_and_condition():
+    buf = TrajectoryBuffer(100)
+    buf.add(traj(3, 0, node="v0"))
+    buf.add(traj(3, 1, node="n1", cond=1))
+    buf.add(traj(3, 2, node="n1", cond=-1))
+    assert [t.episode_id for t in buf.select(node="n1", conditioned=True)] == [1]
+    assert [t.episode_id for t in buf.select(node="n1")] == [1, 2]
+
+
+def test_sampling_is_reproducible_and_transitions_are_consistent():
+    buf = TrajectoryBuffer(1000)
+    for e in range(5):
+        buf.add(traj(6, e))
+    a = [t.episode_id for t in buf.sample(8, np.random.default_rng(3))]
+    b = [t.episode_id for t in buf.sample(8, np.random.default_rng(3))]
+    assert a == b
+    obs, act, nxt = sample_transitions(list(buf), 50, np.random.default_rng(0))
+    assert obs.shape == (50, 2, 2, 3) and act.shape == (50,)
+    # next_obs is the step after obs in the same trajectory.
+    assert np.all(nxt[:, 0, 0, 0] == obs[:, 0, 0, 0] + 1)
+    assert np.all(nxt[:, 1, 1, 0] == obs[:, 1, 1, 0])
+    assert np.all(act == obs[:, 0, 0, 0] % 4)
+    assert len(choose(list(range(10)), 3, np.random.default_rng(0))) == 3
+
+
+def test_state_dict_round_trip_and_validation():
+    buf = TrajectoryBuffer(100)
+    buf.add(traj(3, 0, success=True))
+    other = TrajectoryBuffer(1)
+    other.load_state_dict(buf.state_dict())
+    (t,) = list(other)
+    assert t.success and t.episode_id == 0 and other.capacity_states == 100
+    with pytest.raises(ValueError, match="actions must have"):
+        Trajectory(np.zeros((3, 2, 2, 3), np.uint8), np.zeros(3, np.int64), False, 0, "v0", 0, 0)
+    with pytest.raises(ValueError, match="cond_index"):
+        traj(3, 0, cond=5)

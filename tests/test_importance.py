@@ -1,0 +1,154 @@
+"""L_omega and the contrastive objective of eq. 5; candidate selection; which states come next."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from gstlo_cli.learn.importance import (
+    Importance,
+    ImportanceConfig,
+    next_states,
+    segment_exponents,
+    select_candidates,
+)
+from gstlo_cli.learn.pre_fr import pre_fr
+
+D = 12
+torch.set_num_threads(1)
+
+
+def onehot(states) -> np.ndarray:
+    return np.eye(D, dtype=np.float32)[np.asarray(states)]
+
+
+def random_walks(rng, n, length, must_contain=None, avoid=None):
+    out = []
+    while len(out) < n:
+        w = rng.integers(1, 8, size=length).tolist()
+        if avoid is not None and avoid in w:
+            continue
+        if must_contain is not None:
+            w[int(rng.integers(1, length))] = must_contain
+        out.append([0] + w)
+    return out
+
+
+def segments(walks, config):
+    table = np.eye(D, dtype=np.float32)
+    segs = []
+    for w in walks:
+        for s in pre_fr(onehot(w), None, 0.9):
+            segs.append((np.asarray(w)[s], segment_exponents(s, config.discount_by)))
+    return table, segs
+
+
+def train(walks_pos, walks_neg, config, seed=0, steps=150):
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    imp = Importance(D, config, seed=seed)
+    table, pos = segments(walks_pos, config)
+    _, neg = segments(walks_neg, config)
+    metrics = imp.train(table, pos, neg, rng, steps=steps)
+    return imp, table, metrics
+
+
+def test_the_state_only_positives_visit_becomes_important():
+    rng = np.random.default_rng(0)
+    pos = random_walks(rng, 40, 10, must_contain=9)
+    neg = random_walks(rng, 40, 10, avoid=9)
+    imp, table, metrics = train(pos, neg, ImportanceConfig())
+    values = imp.values(table)
+    assert values[9] >= 0.8
+    assert np.all(np.delete(values, 9)[1:8] < 0.5)
+    # eq. 5 is maximised: positives now out-score negatives.
+    assert metrics["importance_win_rate"] > 0.95
+    cands = select_candidates(table, values, 0.8, 0.9)
+    assert cands.tolist() == [9]
+
+
+def test_l1_penalty_is_switchable_and_lowers_mean_importance():
+    rng = np.random.default_rng(1)
+    pos = random_walks(rng, 40, 10, must_contain=9)
+    neg = random_walks(rng, 40, 10, avoid=9)
+    with_pen, table, m1 = train(pos, neg, ImportanceConfig(l1_penalty=0.2))
+    without, _, m0 = train(pos, neg, ImportanceConfig(l1_penalty=0.0))
+    assert with_pen.values(table).mean() < without.values(table).mean()
+
+
+def test_select_candidates_merges_near_duplicates_and_excludes():
+    table = onehot([1, 2, 3])
+    table = np.concatenate([table, table[:1] + 0.01])  # row 3 ~ row 0
+    values = np.array([0.95, 0.3, 0.9, 0.99])
+    assert select_candidates(table, values, 0.8, 0.9).tolist() == [3, 2]
+    assert select_candidates(table, values, 0.8, 0.9, exclude=table[2:3]).tolist() == [3]
+
+
+def cfg(**kw) -> ImportanceConfig:
+    return ImportanceConfig(**kw)
+
+
+# Candidates a=1, b=2, c=3; other states 4..7; trajectories as symbol lists.
+A, B, C = 1, 2, 3
+
+
+def decide(trajs, cands=(A, B, C), **kw):
+    return next_states(onehot(list(cands)), [onehot(t) for t in trajs], 0.9, cfg(), **kw)
+
+
+def test_sequence_next_is_the_first_subgoal_even_with_revisits():
+    # a;b;c: c also visited before a, b visited before a (early, harmless), but a always
+    # comes before the b that precedes the final c.
+    trajs = [
+        [0, 4, A, 5, B, 6, C],
+        [0, C, 4, A, B, 5, C],
+        [0, B, 4, A, 6, B, C],
+        [0, 5, A, 4, A, B, 7, C],
+        [0, A, B, A, 6, B, C],
+    ]
+    d = decide(trajs)
+    assert [[A, B, C][j] for j in d.next] == [A]
+    assert not d.completing
+
+
+def test_choice_needs_both_options():
+    # (a|b);c
+    trajs = [
+        [0, 4, A, 5, C],
+        [0, B, 6, C],
+        [0, 5, C, 4, A, C],
+        [0, 7, B, 4, C],
+    ]
+    d = decide(trajs)
+    assert sorted([A, B, C][j] for j in d.next) == [A, B]
+
+
+def test_and_gives_both_orders():
+    # a&b from v0: the final state is a or b
+    trajs = [[0, 4, A, 5, B], [0, B, 6, A], [0, 7, A, B], [0, B, A]]
+    d = decide(trajs, cands=(A, B))
+    assert sorted([A, B][j] for j in d.next) == [A, B]
+
+
+def test_completing_child_only_where_a_word_ends():
+    # At the node of a in a;b: every positive ends on b, nothing comes before.
+    trajs = [[A, 4, 5, B], [A, 6, B], [A, 5, 5, 7, B]]
+    d = decide(trajs, cands=(B,))
+    assert d.next == [0] and d.completing
+    d = decide(trajs, cands=(B,), completing_allowed=False)
+    assert d.next == []
+
+
+def test_importance_rule_takes_every_candidate():
+    d = next_states(onehot([A, B]), [onehot([0, A, B])], 0.9, cfg(next_rule="importance"))
+    assert d.next == [0, 1]
+
+
+def test_training_is_deterministic_given_a_seed():
+    rng = np.random.default_rng(3)
+    pos = random_walks(rng, 10, 6, must_contain=9)
+    neg = random_walks(rng, 10, 6, avoid=9)
+    a, table, ma = train(pos, neg, ImportanceConfig(), steps=20)
+    b, _, mb = train(pos, neg, ImportanceConfig(), steps=20)
+    assert ma == mb
+    np.testing.assert_array_equal(a.values(table), b.values(table))
