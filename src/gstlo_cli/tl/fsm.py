@@ -13,7 +13,6 @@ embedded (RSG, Luo et al.). The paper's binary ``p & q`` is the two-operand case
 
 from __future__ import annotations
 
-from collections.abc import Iterable
 from dataclasses import dataclass
 
 import networkx as nx
@@ -51,18 +50,19 @@ def compile_fsm(formula_or_text: Formula | str) -> nx.DiGraph:
             f"the FSM of this formula would have {size} nodes (limit {MAX_FSM_NODES}); "
             "an n-ary '&' of k operands copies each operand 2^(k-1) times"
         )
-    graph = nx.DiGraph(initial=INITIAL, accepting=ACCEPTING, formula=str(formula))
-    graph.add_node(INITIAL)
+    # Nodes and edges are collected in lists and handed to networkx once: adding them one at a
+    # time costs more than the whole compilation.
+    nodes: list[tuple[str, dict]] = [(INITIAL, {})]
+    edges: list[tuple[str, str]] = []
     counter = iter(range(1, size + 1))
 
-    def connect(sources: Iterable[str], targets: Iterable[str]) -> None:
-        targets = list(targets)
-        graph.add_edges_from((u, w) for u in sources for w in targets)
+    def connect(sources: list[str], targets: list[str]) -> None:
+        edges.extend((u, w) for u in sources for w in targets)
 
     def build(node: Formula) -> tuple[list[str], list[str]]:
         if isinstance(node, Symbol):
             name = f"v{next(counter)}"
-            graph.add_node(name, symbol=node.name)
+            nodes.append((name, {"symbol": node.name}))
             return [name], [name]
         if isinstance(node, Then):
             entries, exits = build(node.parts[0])
@@ -82,7 +82,7 @@ def compile_fsm(formula_or_text: Formula | str) -> nx.DiGraph:
         k = len(node.parts)
         # state_exits[S]: the nodes a run can be in right after completing the subset S
         state_exits: dict[int, list[str]] = {0: []}
-        entries: list[str] = []
+        entries = []
         for subset in sorted(range(2**k - 1), key=lambda s: (s.bit_count(), s)):
             for i in range(k):
                 if subset >> i & 1:
@@ -97,8 +97,11 @@ def compile_fsm(formula_or_text: Formula | str) -> nx.DiGraph:
 
     entries, exits = build(formula)
     connect([INITIAL], entries)
-    graph.add_node(ACCEPTING)
+    nodes.append((ACCEPTING, {}))
     connect(exits, [ACCEPTING])
+    graph = nx.DiGraph(initial=INITIAL, accepting=ACCEPTING, formula=str(formula))
+    graph.add_nodes_from(nodes)
+    graph.add_edges_from(edges)
     return graph
 
 

@@ -236,7 +236,12 @@ def _parser() -> Lark:
     # cache=True keeps the built LALR tables in the temp directory (keyed by the grammar's
     # hash), which saves most of a command's start-up time.
     return Lark(
-        grammar_text(), parser="lalr", transformer=_Build(), maybe_placeholders=False, cache=True
+        grammar_text(),
+        parser="lalr",
+        lexer="basic",
+        transformer=_Build(),
+        maybe_placeholders=False,
+        cache=True,
     )
 
 

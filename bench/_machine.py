@@ -1,0 +1,25 @@
+"""Machine facts printed with every benchmark's JSON."""
+
+from __future__ import annotations
+
+import os
+import platform
+import sys
+
+
+def machine_info() -> dict:
+    info = {
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "python": sys.version.split()[0],
+    }
+    try:
+        info["load_average"] = [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        pass
+    for name in ("numpy", "torch", "networkx", "lark"):
+        module = sys.modules.get(name)
+        if module is not None:
+            info[name] = getattr(module, "__version__", "?")
+    return info
