@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import platform
 import sys
@@ -14,10 +15,8 @@ def machine_info() -> dict:
         "cpu_count": os.cpu_count(),
         "python": sys.version.split()[0],
     }
-    try:
+    with contextlib.suppress(OSError):
         info["load_average"] = [round(x, 2) for x in os.getloadavg()]
-    except OSError:
-        pass
     for name in ("numpy", "torch", "networkx", "lark"):
         module = sys.modules.get(name)
         if module is not None:

@@ -17,7 +17,6 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _machine import machine_info  # noqa: E402
-
 from gstlo_cli.tl import BatchMonitor, compile_fsm, parse  # noqa: E402
 from gstlo_cli.tl.sampler import sample_tasks  # noqa: E402
 
