@@ -161,3 +161,27 @@ def test_gymnasium_make_vec_uses_the_batched_core():
     assert isinstance(vec, vector.GridVectorEnv) and vec.num_envs == 6
     vec.reset(seed=0)
     vec.step(np.zeros(6, dtype=int))
+
+
+def test_minihack_vector_has_the_same_info_layout(tmp_path, monkeypatch):
+    pytest.importorskip("gstlo_cli.envs.minihack")
+    monkeypatch.chdir(tmp_path)  # NLE writes files into the working directory
+    n = 2
+    vec = envs.make_vector("minihack", n, "apple", max_steps=6)
+    single = envs.make("minihack", "apple", max_steps=6)
+    obs, info = vec.reset(seed=4)
+    s_obs, s_info = single.reset(seed=5)  # environment 1 of the vector is seeded 4 + 1
+    assert np.array_equal(obs[1], s_obs)
+    assert info["labels"].shape == (n, len(vec.symbols)) and info["labels"].dtype == bool
+    assert info["agent_pos"].shape == (n, 2) and tuple(info["agent_pos"][1]) == s_info["agent_pos"]
+    rng = np.random.default_rng(0)
+    for t in range(6):
+        actions = rng.integers(0, vec.single_action_space.n, n)
+        obs, rew, term, trunc, info = vec.step(actions)
+        s_obs, s_rew, s_term, s_trunc, s_info = single.step(int(actions[1]))
+        assert (rew[1], term[1], trunc[1]) == (s_rew, s_term, s_trunc)
+        assert info["success"][1] == s_info["success"]
+        if t == 5:
+            assert trunc.all() and info["_final_obs"].all()
+            assert np.array_equal(info["final_obs"][1], s_obs)
+            assert info["final_obs"].shape == (n, *vec.single_observation_space.shape)
