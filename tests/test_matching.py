@@ -1,0 +1,100 @@
+"""Matching hand-made rebuilt FSMs to task FSMs, ambiguity included (DESIGN.md section 6)."""
+
+from __future__ import annotations
+
+import networkx as nx
+
+from gstlo_cli.ground.matching import (
+    grounding_accuracy,
+    match,
+    naming_accuracy,
+    rank,
+    trajectory_agreement,
+)
+from gstlo_cli.tl import compile_fsm
+
+
+def tree(edges, leaves, frontier=()):
+    """A rebuilt FSM: edges between node names, node name 'n<k>s<state>' carries state."""
+    g = nx.DiGraph(initial="v0", accepting="vT")
+    g.add_node("v0")
+    g.add_node("vT")
+    for u, w in edges:
+        for n in (u, w):
+            if n != "v0" and n not in g.nodes:
+                g.add_node(n, state=int(n.split("s")[1]))
+        g.add_edge(u, w)
+    for leaf in leaves:
+        g.add_edge(leaf, "vT")
+    return g, set(frontier)
+
+
+def test_sequence_is_named_uniquely():
+    rebuilt = tree([("v0", "n1s0"), ("n1s0", "n2s1"), ("n2s1", "n3s2")], ["n3s2"])
+    m = match([rebuilt], [compile_fsm("a;b;c")])
+    assert m.labelings == [{0: "a", 1: "b", 2: "c"}]
+    assert m.unambiguous and m.complete and m.exact
+    assert m.named() == {"a": 0, "b": 1, "c": 2}
+
+
+def test_or_branches_cannot_be_told_apart_and_say_so():
+    rebuilt = tree([("v0", "n1s0"), ("n1s0", "n2s1"), ("n1s0", "n3s2")], ["n2s1", "n3s2"])
+    m = match([rebuilt], [compile_fsm("l;(w|g)")])
+    assert len(m.labelings) == 2
+    assert m.candidates() == {"g": [1, 2], "l": [0], "w": [1, 2]}
+    assert m.named() == {"l": 0}
+    assert not m.unambiguous
+    truth = {0: {"l"}, 1: {"w"}, 2: {"g"}}
+    assert naming_accuracy(m, truth) == (1 + 1 / 3) / 2
+
+
+def test_several_tasks_intersect_constraints():
+    first = tree([("v0", "n1s0"), ("n1s0", "n2s1"), ("n1s0", "n3s2")], ["n2s1", "n3s2"])
+    second = tree([("v0", "n1s1"), ("n1s1", "n2s0")], ["n2s0"])  # w;l
+    m = match([first, second], [compile_fsm("l;(w|g)"), compile_fsm("w;l")])
+    assert m.labelings == [{0: "l", 1: "w", 2: "g"}]
+    assert m.unambiguous
+
+
+def test_and_lattice_rebuilt_as_a_tree_matches():
+    rebuilt = tree(
+        [("v0", "n1s0"), ("v0", "n2s1"), ("n1s0", "n3s1"), ("n2s1", "n4s0")], ["n3s1", "n4s0"]
+    )
+    m = match([rebuilt], [compile_fsm("a&b")])
+    assert sorted(map(sorted, (lab.items() for lab in m.labelings))) == [
+        [(0, "a"), (1, "b")],
+        [(0, "b"), (1, "a")],
+    ]
+
+
+def test_partial_rebuild_matches_prefixes():
+    rebuilt = tree([("v0", "n1s0")], [], frontier={"n1s0"})
+    m = match([rebuilt], [compile_fsm("a;(b|c)")])
+    assert m.labelings == [{0: "a"}] and not m.complete
+    assert m.candidates()["b"] == []
+
+
+def test_wrong_structure_fits_nothing_and_weaker_reading_is_flagged():
+    # v0 expanded with one child only, but the task starts with a choice of two symbols
+    rebuilt = tree([("v0", "n1s0"), ("n1s0", "n2s1")], ["n2s1"])
+    m = match([rebuilt], [compile_fsm("(a|b);c")])
+    assert m.fits and not m.exact  # only as a subset of what may come next
+    assert {lab[0] for lab in m.labelings} == {"a", "b"}
+    impossible = tree([("v0", "n1s0"), ("n1s0", "n2s0")], ["n2s0"])  # a state twice in a row
+    assert not match([impossible], [compile_fsm("a;b")]).fits
+
+
+def test_trajectory_agreement_ranks_the_true_labeling_first():
+    fsm = compile_fsm("a;b")
+    # trajectories as the important states that hold per step
+    trajs = [([[], [0], [], [1]], True), ([[], [1], [0]], False), ([[], [0], [0]], False)]
+    assert trajectory_agreement({0: "a", 1: "b"}, fsm, trajs) == 1.0
+    assert trajectory_agreement({0: "b", 1: "a"}, fsm, trajs) < 1.0
+    rebuilt = tree([("v0", "n1s0"), ("n1s0", "n2s1")], ["n2s1"], frontier=())
+    m = rank(match([rebuilt], [fsm]), [fsm], [trajs])
+    assert m.best() == {0: "a", 1: "b"} and m.scores == [1.0]
+
+
+def test_grounding_accuracy_counts_discovered_symbols():
+    assert grounding_accuracy(["a", "b", "c"], [{"a"}, {"c"}, set()]) == 2 / 3
+    assert grounding_accuracy(["a"], []) == 0.0
