@@ -1,0 +1,569 @@
+"""The exploration policy ``pi_exp``: a GRU policy trained by recurrent PPO (Section IV-C2).
+
+``pi_exp`` finishes each episode after the first-occupancy features have guided the agent to
+the working node's important state (Algorithm 1, lines 7-10). Its reward is the task's success
+bit alone (R_F = 10 on the final step, Table I). The network is the CNN of Appendix E, a GRU
+(64 units for letter/room, 256 for MiniHack), and linear actor and critic heads; the training
+loop follows CleanRL's ``ppo_atari_lstm``: the recurrent state is multiplied by
+``(1 - episode_start)`` at every step, advantages by GAE, and PPO epochs over minibatches of
+whole sequence chunks re-run from their stored initial hidden states.
+
+Decisions where the paper is vague:
+
+- **Who controls a step.** The caller calls ``act`` on every environment at every vector step
+  (one batched forward pass) and records every step with ``active`` True where ``pi_exp``'s
+  action was taken. Steps guided by ``F_theta`` (``active`` False) are never trained on: they
+  carry no policy, value or entropy loss and their rewards are ignored.
+- **Hand-over.** Because the GRU runs on every step, at the hand-over ``pi_exp``'s state already
+  summarises the guided prefix of the episode ("history dependent", Section IV-C2), and PPO
+  re-runs the GRU over the same prefix, so acting and training see the same state. To start
+  ``pi_exp`` fresh at the hand-over instead, pass ``episode_start=True`` at that step (to ``act``,
+  which stores it); GAE cuts on ``dones``, not on episode starts, so nothing else changes.
+- **GAE with mixed control.** Advantages are computed per environment over its stored sequence.
+  The lambda-trace of an active step continues only into an active step of the same episode; at
+  a switch back to guided control the step bootstraps on the critic's value of the next state
+  (one-step advantage). Episode ends (success or time limit) are terminal, as in CleanRL.
+- **The last stored vector step** only supplies the bootstrap value of the step before it: it is
+  kept, untrained, as the first step of the next rollout, so no extra forward pass is needed.
+- **Gradient clipping** is 1.0 (Table I's "gradient clipping"); the clip range (0.2), epochs
+  (4), advantage normalisation and value clipping, which Table I omits, follow CleanRL.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from torch import nn
+
+from gstlo_cli.learn.networks import Arch, ImageEncoder
+
+
+@dataclass
+class PPOConfig:
+    """Hyperparameters of recurrent PPO for ``pi_exp`` (Table I; others from CleanRL)."""
+
+    steps_per_update: int = 1024
+    """Active (pi_exp-controlled) environment steps collected per update (Table I)."""
+    minibatch_size: int = 256
+    """Active steps per minibatch, rounded up to whole sequence chunks (Table I)."""
+    gamma: float = 0.995
+    """Discount (Table I)."""
+    lr: float = 3e-4
+    """Adam learning rate (Table I)."""
+    gae_lambda: float = 0.95
+    """GAE lambda (Table I)."""
+    ent_coef: float = 0.01
+    """Entropy bonus coefficient (Table I)."""
+    vf_coef: float = 0.5
+    """Value loss coefficient (Table I)."""
+    max_grad_norm: float = 1.0
+    """Gradient-norm clipping (Table I: 1.0)."""
+    clip_coef: float = 0.2
+    """PPO ratio clip range (not in Table I; CleanRL default)."""
+    clip_vloss: bool = True
+    """Clip the value update around the rollout's values (CleanRL default)."""
+    norm_adv: bool = True
+    """Normalise advantages within each minibatch (CleanRL default)."""
+    epochs: int = 4
+    """Passes over the rollout per update (not in Table I; CleanRL default)."""
+    seq_len: int = 64
+    """Length of the sequence chunks of truncated back-propagation through time."""
+    hidden_size: int = 64
+    """GRU units: 64 for letter/room, 256 for MiniHack (Appendix E)."""
+    embed_dim: int = 512
+    """CNN embedding size (Appendix E: 512)."""
+    arch: Arch = "auto"
+    """CNN family of Appendix E: "auto" picks by observation size (see networks.py)."""
+    heads_see_embedding: bool = False
+    """Feed the CNN embedding beside the GRU output to actor and critic (Appendix E is vague)."""
+    adam_eps: float = 1e-5
+    """Adam epsilon (CleanRL default)."""
+
+
+def _layer_init(layer: nn.Linear, std: float) -> nn.Linear:
+    nn.init.orthogonal_(layer.weight, std)
+    nn.init.constant_(layer.bias, 0.0)
+    return layer
+
+
+class RecurrentPolicy(nn.Module):
+    """CNN -> GRU -> actor logits and critic value (Appendix E)."""
+
+    def __init__(
+        self,
+        obs_shape: tuple[int, int, int],
+        n_actions: int,
+        hidden_size: int = 64,
+        embed_dim: int = 512,
+        arch: Arch = "auto",
+        heads_see_embedding: bool = False,
+    ) -> None:
+        super().__init__()
+        self.encoder = ImageEncoder(obs_shape, embed_dim=embed_dim, arch=arch)
+        self.gru = nn.GRUCell(embed_dim, hidden_size)
+        for name, param in self.gru.named_parameters():
+            if "bias" in name:
+                nn.init.constant_(param, 0.0)
+            else:
+                nn.init.orthogonal_(param, 1.0)
+        self.hidden_size = hidden_size
+        self.heads_see_embedding = heads_see_embedding
+        head_in = hidden_size + (embed_dim if heads_see_embedding else 0)
+        self.actor = _layer_init(nn.Linear(head_in, n_actions), 0.01)
+        self.critic = _layer_init(nn.Linear(head_in, 1), 1.0)
+
+    def _heads(self, h: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        feats = torch.cat([h, x], dim=-1) if self.heads_see_embedding else h
+        return self.actor(feats), self.critic(feats).squeeze(-1)
+
+    def step(
+        self, obs: torch.Tensor, hidden: torch.Tensor, episode_start: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """One step for a batch: (logits [B, A], value [B], new hidden [B, H]).
+
+        The incoming hidden state is zeroed where ``episode_start`` (CleanRL's ``1 - done``).
+        """
+        x = self.encoder(obs)
+        h = self.gru(x, hidden * (1.0 - episode_start.float())[:, None])
+        logits, value = self._heads(h, x)
+        return logits, value, h
+
+    def unroll(
+        self, obs: torch.Tensor, hidden: torch.Tensor, episode_start: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Run sequences [L, M, H, W, C] from initial states [M, hidden]: logits, values [L, M]."""
+        length, m = obs.shape[:2]
+        x = self.encoder(obs.reshape(length * m, *obs.shape[2:])).view(length, m, -1)
+        keep = 1.0 - episode_start.float()
+        h = hidden
+        outs = []
+        for t in range(length):
+            h = self.gru(x[t], h * keep[t][:, None])
+            outs.append(h)
+        return self._heads(torch.stack(outs), x)
+
+
+def compute_gae(
+    rewards: np.ndarray,
+    values: np.ndarray,
+    dones: np.ndarray,
+    active: np.ndarray,
+    gamma: float,
+    gae_lambda: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """GAE per environment column with mixed control (see the module docstring).
+
+    ``rewards``, ``dones``: [T, B] for the trained steps; ``values``, ``active``: [T + 1, B], the
+    last row being the step that supplies the bootstrap value. ``dones[t]`` means the episode
+    ended with step ``t``. Returns (advantages, returns), both [T, B]; entries of inactive steps
+    are meaningless and must be masked by the caller.
+    """
+    rewards = np.asarray(rewards, dtype=np.float64)
+    values = np.asarray(values, dtype=np.float64)
+    t_len = rewards.shape[0]
+    if values.shape[0] != t_len + 1 or np.shape(active)[0] != t_len + 1:
+        raise ValueError(
+            f"compute_gae: values and active need T + 1 = {t_len + 1} rows, got "
+            f"{values.shape[0]} and {np.shape(active)[0]}"
+        )
+    nonterminal = 1.0 - np.asarray(dones, dtype=np.float64)
+    next_active = np.asarray(active, dtype=np.float64)[1:]
+    adv = np.zeros_like(rewards)
+    last = np.zeros(rewards.shape[1:], dtype=np.float64)
+    for t in range(t_len - 1, -1, -1):
+        delta = rewards[t] + gamma * values[t + 1] * nonterminal[t] - values[t]
+        last = delta + gamma * gae_lambda * nonterminal[t] * next_active[t] * last
+        adv[t] = last
+    return adv, adv + values[:-1]
+
+
+class Rollout(NamedTuple):
+    """The stored rollout as arrays with a leading time axis [T, B, ...]."""
+
+    obs: np.ndarray
+    actions: np.ndarray
+    log_probs: np.ndarray
+    values: np.ndarray
+    rewards: np.ndarray
+    dones: np.ndarray
+    active: np.ndarray
+    episode_starts: np.ndarray
+    hidden_in: np.ndarray
+
+
+class RolloutStore:
+    """Per-vector-step storage for recurrent PPO, every environment at every step."""
+
+    FIELDS = Rollout._fields
+
+    def __init__(self) -> None:
+        self.rows: list[tuple[np.ndarray, ...]] = []
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def add(self, row: tuple[np.ndarray, ...]) -> None:
+        self.rows.append(row)
+
+    def n_trainable(self) -> int:
+        """Active steps among all rows but the last (which only supplies a bootstrap value)."""
+        return int(sum(row[6].sum() for row in self.rows[:-1]))
+
+    def stacked(self) -> Rollout:
+        return Rollout(*(np.stack(col) for col in zip(*self.rows, strict=True)))
+
+    def keep_last(self) -> None:
+        self.rows = self.rows[-1:]
+
+    def clear(self) -> None:
+        self.rows = []
+
+
+class RecurrentPPO:
+    """Recurrent PPO on the success reward for ``pi_exp`` (Section IV-C2, Table I).
+
+    Per vector step: ``actions, hidden, extras = ppo.act(obs, hidden, episode_start)`` for every
+    environment, take ``actions`` where ``pi_exp`` controls, step the environments, then
+    ``ppo.record(obs, taken_actions, rewards, dones, active, extras)``; when ``ppo.ready()``,
+    ``ppo.update()``.
+    """
+
+    def __init__(
+        self,
+        obs_shape: tuple[int, int, int],
+        n_actions: int,
+        config: PPOConfig | None = None,
+        device: str | torch.device = "cpu",
+        seed: int | None = None,
+    ) -> None:
+        self.config = config = config if config is not None else PPOConfig()
+        if len(obs_shape) != 3:
+            raise ValueError(f"RecurrentPPO: obs_shape must be (H, W, C), got {obs_shape}")
+        if n_actions < 1:
+            raise ValueError(f"RecurrentPPO: n_actions must be >= 1, got {n_actions}")
+        if config.seq_len < 1 or config.minibatch_size < 1 or config.steps_per_update < 1:
+            raise ValueError("PPOConfig: seq_len, minibatch_size and steps_per_update must be >= 1")
+        self.obs_shape = tuple(int(x) for x in obs_shape)
+        self.n_actions = int(n_actions)
+        self.device = torch.device(device)
+        self._gen = torch.Generator()
+        if seed is None:
+            self._gen.seed()
+            self.policy = self._build_policy()
+        else:
+            self._gen.manual_seed(int(seed))
+            # Seeded initialisation that leaves the caller's global torch RNG alone.
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(int(seed))
+                self.policy = self._build_policy()
+        self.optimizer = torch.optim.Adam(
+            self.policy.parameters(), lr=config.lr, eps=config.adam_eps
+        )
+        self.store = RolloutStore()
+        self.n_updates = 0
+
+    def _build_policy(self) -> RecurrentPolicy:
+        cfg = self.config
+        return RecurrentPolicy(
+            self.obs_shape,
+            self.n_actions,
+            cfg.hidden_size,
+            cfg.embed_dim,
+            cfg.arch,
+            cfg.heads_see_embedding,
+        ).to(self.device)
+
+    # -- acting ------------------------------------------------------------------------------
+
+    def initial_state(self, batch_size: int) -> torch.Tensor:
+        """Zero GRU state [batch_size, hidden_size]."""
+        return torch.zeros(batch_size, self.config.hidden_size, device=self.device)
+
+    def _check_obs(self, obs: np.ndarray, what: str) -> np.ndarray:
+        obs = np.asarray(obs)
+        if obs.ndim != 4 or tuple(obs.shape[1:]) != self.obs_shape:
+            raise ValueError(
+                f"RecurrentPPO.{what}: expected observations [B, *{self.obs_shape}], "
+                f"got {obs.shape}"
+            )
+        return obs
+
+    @torch.no_grad()
+    def act(
+        self,
+        obs: np.ndarray,
+        hidden: torch.Tensor,
+        episode_start: np.ndarray,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, torch.Tensor, dict[str, np.ndarray]]:
+        """Sample (or, ``deterministic``, take the most likely) actions for every environment.
+
+        ``hidden`` [B, hidden_size] is the state returned by the previous call (or
+        ``initial_state``); ``episode_start`` [B] marks observations that begin an episode
+        (the state is zeroed there). Returns (actions [B], new hidden, extras) where extras
+        holds what ``record`` stores: ``hidden_in``, ``episode_start``, ``log_prob``, ``value``.
+        """
+        obs = self._check_obs(obs, "act")
+        b = obs.shape[0]
+        start = np.asarray(episode_start, dtype=bool)
+        if start.shape != (b,) or tuple(hidden.shape) != (b, self.config.hidden_size):
+            raise ValueError(
+                f"RecurrentPPO.act: episode_start must be bool [{b}] and hidden "
+                f"[{b}, {self.config.hidden_size}], got {start.shape} and {tuple(hidden.shape)}"
+            )
+        hidden = hidden.to(self.device)
+        logits, value, new_hidden = self.policy.step(
+            torch.as_tensor(obs, device=self.device),
+            hidden,
+            torch.as_tensor(start, device=self.device),
+        )
+        log_probs = torch.log_softmax(logits, dim=-1)
+        if deterministic:
+            actions = logits.argmax(dim=-1)
+        else:
+            actions = torch.multinomial(log_probs.exp().cpu(), 1, generator=self._gen)[:, 0]
+            actions = actions.to(self.device)
+        log_prob = log_probs.gather(1, actions[:, None])[:, 0]
+        extras = {
+            "hidden_in": hidden.cpu().numpy().astype(np.float32),
+            "episode_start": start.copy(),
+            "log_prob": log_prob.cpu().numpy().astype(np.float32),
+            "value": value.cpu().numpy().astype(np.float32),
+        }
+        return actions.cpu().numpy().astype(np.int64), new_hidden, extras
+
+    # -- storage -----------------------------------------------------------------------------
+
+    def record(
+        self,
+        obs: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        dones: np.ndarray,
+        active: np.ndarray,
+        extras: dict[str, np.ndarray],
+    ) -> None:
+        """Store one vector step of every environment.
+
+        ``obs`` is what ``act`` saw, ``actions`` what was taken (pi_exp's where ``active``, the
+        guide's elsewhere), ``rewards``/``dones`` what the step returned (``dones`` True where
+        the episode ended with this step, by success or time limit), ``active`` [B] True where
+        pi_exp controlled the step, ``extras`` what ``act`` returned for this step.
+        """
+        obs = self._check_obs(obs, "record")
+        b = obs.shape[0]
+        cols = {
+            "actions": np.asarray(actions, dtype=np.int64),
+            "rewards": np.asarray(rewards, dtype=np.float32),
+            "dones": np.asarray(dones, dtype=bool),
+            "active": np.asarray(active, dtype=bool),
+        }
+        for name, col in cols.items():
+            if col.shape != (b,):
+                raise ValueError(
+                    f"RecurrentPPO.record: {name} must have shape [{b}], got {col.shape}"
+                )
+        missing = {"hidden_in", "episode_start", "log_prob", "value"} - set(extras)
+        if missing:
+            raise ValueError(f"RecurrentPPO.record: extras lacks {sorted(missing)} (pass act's)")
+        if extras["value"].shape != (b,):
+            raise ValueError("RecurrentPPO.record: extras come from an act call of another batch")
+        if self.store.rows and self.store.rows[-1][0].shape != obs.shape:
+            raise ValueError("RecurrentPPO.record: the number of environments changed mid-rollout")
+        self.store.add(
+            (
+                obs.copy(),
+                cols["actions"],
+                extras["log_prob"],
+                extras["value"],
+                cols["rewards"],
+                cols["dones"],
+                cols["active"],
+                extras["episode_start"],
+                extras["hidden_in"],
+            )
+        )
+
+    def n_stored_active(self) -> int:
+        """Active steps ready for training (all stored rows but the last)."""
+        return self.store.n_trainable()
+
+    def ready(self) -> bool:
+        """True once at least ``steps_per_update`` trainable active steps are stored."""
+        return self.n_stored_active() >= self.config.steps_per_update
+
+    def clear(self) -> None:
+        """Drop the stored rollout (e.g. when the environments are reset out of turn)."""
+        self.store.clear()
+
+    # -- training ----------------------------------------------------------------------------
+
+    def _chunks(self, t_len: int, n_envs: int) -> tuple[np.ndarray, np.ndarray]:
+        """(env, start) of every chunk of ``seq_len`` trainable rows of every env column."""
+        starts = np.arange(0, t_len, self.config.seq_len)
+        env_idx = np.repeat(np.arange(n_envs), len(starts))
+        start_idx = np.tile(starts, n_envs)
+        return env_idx, start_idx
+
+    def _chunk_index(
+        self, env_idx: np.ndarray, start_idx: np.ndarray, t_len: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Time and env indices [L, M] of chunks and the mask of rows inside the rollout."""
+        tt = start_idx[None, :] + np.arange(self.config.seq_len)[:, None]
+        valid = tt < t_len
+        return np.minimum(tt, t_len - 1), np.broadcast_to(env_idx, tt.shape), valid
+
+    def _unroll(
+        self, ro: Rollout, tt: np.ndarray, bb: np.ndarray, start_idx: np.ndarray, env_idx
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        dev = self.device
+        obs = torch.as_tensor(ro.obs[tt, bb], device=dev)
+        h0 = torch.as_tensor(ro.hidden_in[start_idx, env_idx], device=dev)
+        starts = torch.as_tensor(ro.episode_starts[tt, bb], device=dev)
+        return self.policy.unroll(obs, h0, starts)
+
+    @torch.no_grad()
+    def evaluate_store(self) -> tuple[np.ndarray, np.ndarray]:
+        """Log-probs of the stored actions and values [T, B], re-run as ``update`` does.
+
+        Before any gradient step they equal what ``act`` returned: a check that chunked re-runs
+        from stored hidden states reproduce the acting recurrence.
+        """
+        ro = self.store.stacked()
+        t_len, n_envs = ro.actions.shape
+        env_idx, start_idx = self._chunks(t_len, n_envs)
+        tt, bb, valid = self._chunk_index(env_idx, start_idx, t_len)
+        logits, values = self._unroll(ro, tt, bb, start_idx, env_idx)
+        lp = torch.log_softmax(logits, -1).gather(
+            -1, torch.as_tensor(ro.actions[tt, bb])[..., None]
+        )
+        out_lp = np.zeros((t_len, n_envs), dtype=np.float32)
+        out_v = np.zeros((t_len, n_envs), dtype=np.float32)
+        out_lp[tt[valid], bb[valid]] = lp[..., 0].cpu().numpy()[valid]
+        out_v[tt[valid], bb[valid]] = values.cpu().numpy()[valid]
+        return out_lp, out_v
+
+    def update(self) -> dict[str, float]:
+        """GAE and PPO epochs over the stored rollout; keeps only its last step afterwards."""
+        cfg = self.config
+        if len(self.store) < 2 or self.store.n_trainable() == 0:
+            raise RuntimeError(
+                "RecurrentPPO.update: no active steps stored (record steps with active=True)"
+            )
+        ro = self.store.stacked()
+        t_len = ro.actions.shape[0] - 1  # the last row only bootstraps
+        n_envs = ro.actions.shape[1]
+        adv, ret = compute_gae(
+            ro.rewards[:-1], ro.values, ro.dones[:-1], ro.active, cfg.gamma, cfg.gae_lambda
+        )
+        env_idx, start_idx = self._chunks(t_len, n_envs)
+        tt_all, _, valid_all = self._chunk_index(env_idx, start_idx, t_len)
+        n_active = (ro.active[:-1][tt_all, env_idx[None, :]] & valid_all).sum(axis=0)
+        keep = n_active > 0
+        env_idx, start_idx, n_active = env_idx[keep], start_idx[keep], n_active[keep]
+
+        dev = self.device
+        stats: dict[str, list[float]] = {
+            k: [] for k in ("policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac")
+        }
+        for _ in range(cfg.epochs):
+            order = torch.randperm(len(env_idx), generator=self._gen).numpy()
+            begin = np.cumsum(n_active[order]) - n_active[order]
+            groups = begin // cfg.minibatch_size
+            for g in np.unique(groups):
+                sel = order[groups == g]
+                tt, bb, valid = self._chunk_index(env_idx[sel], start_idx[sel], t_len)
+                mask_np = valid & ro.active[tt, bb]
+                mask = torch.as_tensor(mask_np, device=dev)
+                logits, values = self._unroll(ro, tt, bb, start_idx[sel], env_idx[sel])
+                log_probs = torch.log_softmax(logits, dim=-1)
+                actions = torch.as_tensor(ro.actions[tt, bb], device=dev)
+                new_lp = log_probs.gather(-1, actions[..., None])[..., 0][mask]
+                entropy = -(log_probs.exp() * log_probs).sum(-1)[mask]
+                old_lp = torch.as_tensor(ro.log_probs[tt, bb], device=dev)[mask]
+                old_v = torch.as_tensor(ro.values[tt, bb], device=dev)[mask]
+                mb_adv = torch.as_tensor(adv[tt, bb], dtype=torch.float32, device=dev)[mask]
+                mb_ret = torch.as_tensor(ret[tt, bb], dtype=torch.float32, device=dev)[mask]
+                new_v = values[mask]
+
+                log_ratio = new_lp - old_lp
+                ratio = log_ratio.exp()
+                if cfg.norm_adv and mb_adv.numel() > 1:
+                    mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
+                pg_loss = torch.max(
+                    -mb_adv * ratio,
+                    -mb_adv * torch.clamp(ratio, 1 - cfg.clip_coef, 1 + cfg.clip_coef),
+                ).mean()
+                if cfg.clip_vloss:
+                    v_clipped = old_v + torch.clamp(new_v - old_v, -cfg.clip_coef, cfg.clip_coef)
+                    v_loss = (
+                        0.5 * torch.max((new_v - mb_ret) ** 2, (v_clipped - mb_ret) ** 2).mean()
+                    )
+                else:
+                    v_loss = 0.5 * ((new_v - mb_ret) ** 2).mean()
+                ent = entropy.mean()
+                loss = pg_loss - cfg.ent_coef * ent + cfg.vf_coef * v_loss
+
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.max_grad_norm)
+                self.optimizer.step()
+                with torch.no_grad():
+                    stats["policy_loss"].append(float(pg_loss))
+                    stats["value_loss"].append(float(v_loss))
+                    stats["entropy"].append(float(ent))
+                    stats["approx_kl"].append(float(((ratio - 1) - log_ratio).mean()))
+                    stats["clipfrac"].append(
+                        float(((ratio - 1.0).abs() > cfg.clip_coef).float().mean())
+                    )
+
+        act_mask = ro.active[:-1]
+        y_true, y_pred = ret[act_mask], ro.values[:-1][act_mask]
+        var = float(np.var(y_true))
+        out = {f"ppo_{k}": float(np.mean(v)) for k, v in stats.items()}
+        # 0.0 rather than NaN when the returns are constant, so metrics stay valid JSON.
+        out["ppo_explained_variance"] = (
+            0.0 if var == 0 else float(1 - np.var(y_true - y_pred) / var)
+        )
+        out["ppo_active_steps"] = float(act_mask.sum())
+        out["ppo_episodes_ended"] = float((ro.dones[:-1] & act_mask).sum())
+        self.n_updates += 1
+        self.store.keep_last()
+        return out
+
+    # -- checkpoints -------------------------------------------------------------------------
+
+    def state_dict(self, include_rollout: bool = True) -> dict:
+        """Weights, optimizer state, counters, RNG state and (optionally) the stored rollout.
+
+        Tensors only: loadable with ``torch.load(..., weights_only=True)``. Saving the rollout
+        lets a resumed run continue exactly; leave it out for small checkpoints.
+        """
+        state = {
+            "policy": self.policy.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "n_updates": torch.tensor(self.n_updates, dtype=torch.int64),
+            "generator": self._gen.get_state(),
+        }
+        if include_rollout and len(self.store):
+            ro = self.store.stacked()
+            state["rollout"] = {
+                k: torch.from_numpy(np.ascontiguousarray(v))
+                for k, v in zip(Rollout._fields, ro, strict=True)
+            }
+        return state
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore what ``state_dict`` saved; without a saved rollout the store is emptied."""
+        self.policy.load_state_dict(state["policy"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.n_updates = int(state["n_updates"])
+        self._gen.set_state(state["generator"])
+        self.store.clear()
+        if "rollout" in state:
+            cols = [state["rollout"][k].numpy() for k in Rollout._fields]
+            for t in range(cols[0].shape[0]):
+                self.store.add(tuple(col[t].copy() for col in cols))

@@ -1,0 +1,243 @@
+"""The exploration policy pi_exp: GRU policy and recurrent PPO (Section IV-C2, Table I)."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import pytest
+import torch
+
+from gstlo_cli.learn.exploration import PPOConfig, RecurrentPolicy, RecurrentPPO, compute_gae
+
+N_CELLS = 7
+OBS_SHAPE = (3, N_CELLS, 3)
+TINY = {"hidden_size": 8, "embed_dim": 32, "steps_per_update": 64, "minibatch_size": 32}
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """Two threads on a shared 2-core machine thrash; one is faster and deterministic."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+class Corridor:
+    """B corridors of N_CELLS as 3 x N images; start left, reward 10 at the right end.
+
+    Actions: 0 left, 1 right, 2 stay. The first ``guided`` steps of each episode are meant to
+    be taken by someone else (the test's stand-in for the FF guide).
+    """
+
+    def __init__(self, n_envs: int, limit: int = 14) -> None:
+        self.n_envs, self.limit = n_envs, limit
+        self.pos = np.zeros(n_envs, dtype=int)
+        self.t = np.zeros(n_envs, dtype=int)
+
+    def obs(self) -> np.ndarray:
+        out = np.zeros((self.n_envs, *OBS_SHAPE), dtype=np.uint8)
+        out[:, :, -1, 1] = 200
+        out[np.arange(self.n_envs), 1, self.pos, 0] = 255
+        return out
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        self.pos = np.clip(self.pos + np.array([-1, 1, 0])[actions], 0, N_CELLS - 1)
+        self.t += 1
+        success = self.pos == N_CELLS - 1
+        done = success | (self.t >= self.limit)
+        self.pos[done] = 0
+        self.t[done] = 0
+        return self.obs(), 10.0 * success, done, success
+
+
+def collect(ppo: RecurrentPPO, env: Corridor, steps: int, guided: int, rng, train: bool = True):
+    """Run the act/record loop; return the success bit of every finished episode."""
+    obs = env.obs()
+    hidden = ppo.initial_state(env.n_envs)
+    start = np.ones(env.n_envs, dtype=bool)
+    results = []
+    for _ in range(steps):
+        actions, new_hidden, extras = ppo.act(obs, hidden, start)
+        active = env.t >= guided
+        taken = np.where(active, actions, rng.integers(3, size=env.n_envs))
+        next_obs, reward, done, success = env.step(taken)
+        ppo.record(obs, taken, reward, done, active, extras)
+        if train and ppo.ready():
+            ppo.update()
+        results.extend(success[done].tolist())
+        obs, hidden, start = next_obs, new_hidden, done
+    return np.array(results)
+
+
+def test_hidden_state_is_reset_at_episode_start() -> None:
+    torch.manual_seed(0)
+    pol = RecurrentPolicy(OBS_SHAPE, 3, hidden_size=8, embed_dim=16)
+    obs = torch.as_tensor(Corridor(4).obs())
+    h = torch.randn(4, 8)
+    start = torch.tensor([True, False, True, False])
+    logits, value, h1 = pol.step(obs, h, start)
+    _, _, h_zero = pol.step(obs, torch.zeros(4, 8), start)
+    torch.testing.assert_close(h1[start], h_zero[start])
+    assert not torch.allclose(h1[~start], h_zero[~start])
+    # unroll applies the same mask at every step of a sequence
+    seq = obs[None].repeat(3, 1, 1, 1, 1)
+    starts = torch.tensor([[False] * 4, [True, False, False, True], [False] * 4])
+    logits_u, values_u = pol.unroll(seq, h, starts)
+    hh = h
+    for t in range(3):
+        lg, v, hh = pol.step(seq[t], hh, starts[t])
+        torch.testing.assert_close(logits_u[t], lg)
+        torch.testing.assert_close(values_u[t], v)
+
+
+def test_gae_equals_direct_sum() -> None:
+    rng = np.random.default_rng(0)
+    t_len, b, gamma, lam = 9, 3, 0.9, 0.8
+    rewards = rng.normal(size=(t_len, b))
+    values = rng.normal(size=(t_len + 1, b))
+    dones = np.zeros((t_len, b), dtype=bool)
+    dones[3, 0] = dones[6, 1] = True
+    active = np.ones((t_len + 1, b), dtype=bool)
+    active[5, 2] = False  # a switch back to guided control in env 2
+    adv, ret = compute_gae(rewards, values, dones, active, gamma, lam)
+
+    want = np.zeros((t_len, b))
+    for e in range(b):
+        for t in range(t_len):
+            total, weight = 0.0, 1.0
+            for k in range(t, t_len):
+                boot = 0.0 if dones[k, e] else gamma * values[k + 1, e]
+                total += weight * (rewards[k, e] + boot - values[k, e])
+                if dones[k, e] or not active[k + 1, e]:
+                    break
+                weight *= gamma * lam
+            want[t, e] = total
+    np.testing.assert_allclose(adv, want, rtol=1e-10)
+    np.testing.assert_allclose(ret, want + values[:-1], rtol=1e-10)
+    # Hand-checked entries: the terminal step has no bootstrap; the step before a switch
+    # bootstraps on the next value but stops the trace.
+    assert adv[3, 0] == pytest.approx(rewards[3, 0] - values[3, 0])
+    assert adv[4, 2] == pytest.approx(rewards[4, 2] + gamma * values[5, 2] - values[4, 2])
+
+
+def test_chunked_replay_reproduces_acting() -> None:
+    cfg = PPOConfig(**{**TINY, "seq_len": 5})
+    ppo = RecurrentPPO(OBS_SHAPE, 3, cfg, seed=1)
+    collect(ppo, Corridor(3, limit=6), 23, guided=2, rng=np.random.default_rng(1), train=False)
+    ro = ppo.store.stacked()
+    assert ro.episode_starts[1:].any()  # episodes restart inside chunks
+    log_probs, values = ppo.evaluate_store()
+    # At guided steps the stored log-prob is of pi_exp's own sample, not of the taken action.
+    act = ro.active
+    np.testing.assert_allclose(log_probs[act], ro.log_probs[act], atol=1e-5)
+    np.testing.assert_allclose(values, ro.values, atol=1e-5)
+
+
+def _rollout_pair(seed: int):
+    """Two PPOs with one seed, fed the same rollout except at guided (inactive) steps."""
+    cfg = PPOConfig(**{**TINY, "seq_len": 4, "epochs": 2})
+    one = RecurrentPPO(OBS_SHAPE, 3, cfg, seed=seed)
+    two = RecurrentPPO(OBS_SHAPE, 3, cfg, seed=seed)
+    collect(one, Corridor(4, limit=8), 30, guided=3, rng=np.random.default_rng(seed), train=False)
+    two.load_state_dict(one.state_dict(include_rollout=False))  # same sampler state too
+    rng = np.random.default_rng(99)
+    for row in one.store.rows:
+        obs, actions, lp, values, rewards, dones, active, starts, hidden = row
+        actions = np.where(active, actions, rng.integers(3, size=actions.shape))
+        lp = np.where(active, lp, rng.normal(size=lp.shape)).astype(np.float32)
+        rewards = np.where(active, rewards, rng.normal(size=rewards.shape) * 10)
+        rewards = rewards.astype(np.float32)
+        two.store.add((obs, actions, lp, values, rewards, dones, active, starts, hidden))
+    return one, two
+
+
+def test_inactive_steps_are_not_trained_on() -> None:
+    one, two = _rollout_pair(seed=2)
+    assert (~np.stack([r[6] for r in one.store.rows])).sum() > 10
+    s1, s2 = one.update(), two.update()
+    assert s1 == s2
+    for p, q in zip(one.policy.parameters(), two.policy.parameters(), strict=True):
+        torch.testing.assert_close(p, q, rtol=0, atol=0)
+
+    # ...while a change at an active step does change the update.
+    three, four = _rollout_pair(seed=2)
+    row = list(four.store.rows[5])
+    row[4] = np.where(row[6], row[4] + 5.0, row[4]).astype(np.float32)
+    assert row[6].any()
+    four.store.rows[5] = tuple(row)
+    three.update(), four.update()
+    assert any(
+        not torch.equal(p, q)
+        for p, q in zip(three.policy.parameters(), four.policy.parameters(), strict=True)
+    )
+
+
+def test_ready_counts_active_steps_and_update_keeps_last_row() -> None:
+    ppo = RecurrentPPO(OBS_SHAPE, 3, PPOConfig(**TINY), seed=3)
+    env, rng = Corridor(4), np.random.default_rng(3)
+    collect(ppo, env, 10, guided=2, rng=rng, train=False)
+    active = np.stack([r[6] for r in ppo.store.rows])
+    assert ppo.n_stored_active() == active[:-1].sum()
+    assert ppo.ready() == (active[:-1].sum() >= 64)
+    last = ppo.store.rows[-1]
+    stats = ppo.update()
+    assert stats["ppo_active_steps"] == active[:-1].sum()
+    assert len(ppo.store) == 1 and ppo.store.rows[0] is last
+    with pytest.raises(RuntimeError, match="no active steps"):
+        ppo.update()
+
+
+def test_seeded_training_is_deterministic_and_checkpoint_resumes() -> None:
+    def run(seed: int, steps: int = 40) -> tuple[RecurrentPPO, np.ndarray]:
+        ppo = RecurrentPPO(OBS_SHAPE, 3, PPOConfig(**TINY), seed=seed)
+        res = collect(ppo, Corridor(4), steps, guided=2, rng=np.random.default_rng(seed))
+        return ppo, res
+
+    a, res_a = run(4)
+    b, res_b = run(4)
+    np.testing.assert_array_equal(res_a, res_b)
+    assert a.n_updates >= 1
+    for p, q in zip(a.policy.parameters(), b.policy.parameters(), strict=True):
+        torch.testing.assert_close(p, q, rtol=0, atol=0)
+
+    buf = io.BytesIO()
+    torch.save(a.state_dict(), buf)
+    buf.seek(0)
+    c = RecurrentPPO(OBS_SHAPE, 3, PPOConfig(**TINY), seed=123)
+    c.load_state_dict(torch.load(buf, weights_only=True))
+    assert c.n_updates == a.n_updates and len(c.store) == len(a.store)
+    for _ in range(70):  # keep recording the same data into both until both update
+        row = a.store.rows[-1]
+        a.store.add(row)
+        c.store.add(tuple(x.copy() for x in row))
+    assert a.update() == c.update()
+    obs = Corridor(4).obs()
+    h = a.initial_state(4)
+    start = np.ones(4, dtype=bool)
+    np.testing.assert_array_equal(a.act(obs, h, start)[0], c.act(obs, h, start)[0])
+
+
+def test_ppo_raises_success_on_a_sparse_corridor() -> None:
+    cfg = PPOConfig(**{**TINY, "steps_per_update": 128, "lr": 1e-3, "seq_len": 16})
+    ppo = RecurrentPPO(OBS_SHAPE, 3, cfg, seed=0)
+    env, rng = Corridor(8), np.random.default_rng(0)
+    before = collect(ppo, env, 100, guided=2, rng=rng, train=False)
+    ppo.clear()
+    collect(ppo, env, 400, guided=2, rng=rng)  # 3,200 environment steps of training
+    after = collect(ppo, env, 100, guided=2, rng=rng, train=False)
+    assert before.mean() < 0.4
+    assert after.mean() > before.mean() + 0.3, (before.mean(), after.mean())
+
+
+def test_bad_input_is_named() -> None:
+    ppo = RecurrentPPO(OBS_SHAPE, 3, PPOConfig(**TINY), seed=0)
+    obs = Corridor(2).obs()
+    with pytest.raises(ValueError, match="observations"):
+        ppo.act(obs[:, :2], ppo.initial_state(2), np.zeros(2, dtype=bool))
+    with pytest.raises(ValueError, match="episode_start"):
+        ppo.act(obs, ppo.initial_state(3), np.zeros(2, dtype=bool))
+    _, _, extras = ppo.act(obs, ppo.initial_state(2), np.zeros(2, dtype=bool))
+    with pytest.raises(ValueError, match="active"):
+        ppo.record(obs, np.zeros(2, int), np.zeros(2), np.zeros(2, bool), np.zeros(3, bool), extras)
