@@ -84,12 +84,15 @@ def test_hidden_state_is_reset_at_episode_start() -> None:
     # unroll applies the same mask at every step of a sequence
     seq = obs[None].repeat(3, 1, 1, 1, 1)
     starts = torch.tensor([[False] * 4, [True, False, False, True], [False] * 4])
-    logits_u, values_u = pol.unroll(seq, h, starts)
-    hh = h
-    for t in range(3):
-        lg, v, hh = pol.step(seq[t], hh, starts[t])
-        torch.testing.assert_close(logits_u[t], lg)
-        torch.testing.assert_close(values_u[t], v)
+    first_only = torch.zeros_like(starts)
+    first_only[0] = start
+    for starts_ in (starts, first_only):  # the step-by-step path and the fused path
+        logits_u, values_u = pol.unroll(seq, h, starts_)
+        hh = h
+        for t in range(3):
+            lg, v, hh = pol.step(seq[t], hh, starts_[t])
+            torch.testing.assert_close(logits_u[t], lg)
+            torch.testing.assert_close(values_u[t], v)
 
 
 def test_gae_equals_direct_sum() -> None:
@@ -128,11 +131,31 @@ def test_chunked_replay_reproduces_acting() -> None:
     collect(ppo, Corridor(3, limit=6), 23, guided=2, rng=np.random.default_rng(1), train=False)
     ro = ppo.store.stacked()
     assert ro.episode_starts[1:].any()  # episodes restart inside chunks
-    log_probs, values = ppo.evaluate_store()
-    # At guided steps the stored log-prob is of pi_exp's own sample, not of the taken action.
     act = ro.active
+    # Every row in chunks of seq_len (guided rows included)...
+    log_probs, values = ppo.evaluate_store(active_only=False)
+    # At guided steps the stored log-prob is of pi_exp's own sample, not of the taken action.
     np.testing.assert_allclose(log_probs[act], ro.log_probs[act], atol=1e-5)
     np.testing.assert_allclose(values, ro.values, atol=1e-5)
+    # ...and update's chunks: runs of active rows only, each from its stored hidden state.
+    log_probs, values = ppo.evaluate_store(active_only=True)
+    np.testing.assert_allclose(log_probs[act], ro.log_probs[act], atol=1e-5)
+    np.testing.assert_allclose(values[act], ro.values[act], atol=1e-5)
+    assert (values[~act] == 0).all()
+
+
+def test_chunks_cover_active_runs_exactly() -> None:
+    ppo = RecurrentPPO(OBS_SHAPE, 3, PPOConfig(**{**TINY, "seq_len": 3}), seed=0)
+    mask = np.array([[1, 0], [1, 1], [0, 1], [1, 1], [1, 1], [1, 1], [1, 0], [1, 1]], dtype=bool)
+    no_breaks = np.zeros_like(mask)
+    env_idx, start_idx, length = ppo._chunks(mask, no_breaks)
+    got = sorted(zip(env_idx.tolist(), start_idx.tolist(), length.tolist(), strict=True))
+    assert got == [(0, 0, 2), (0, 3, 3), (0, 6, 2), (1, 1, 3), (1, 4, 2), (1, 7, 1)]
+    breaks = no_breaks.copy()
+    breaks[4, 0] = breaks[1, 1] = breaks[6, 1] = True  # episode starts; row 6 of env 1 is guided
+    env_idx, start_idx, length = ppo._chunks(mask, breaks)
+    got = sorted(zip(env_idx.tolist(), start_idx.tolist(), length.tolist(), strict=True))
+    assert got == [(0, 0, 2), (0, 3, 1), (0, 4, 3), (0, 7, 1), (1, 1, 3), (1, 4, 2), (1, 7, 1)]
 
 
 def _rollout_pair(seed: int):

@@ -15,10 +15,12 @@ Decisions where the paper is vague:
   action was taken. Steps guided by ``F_theta`` (``active`` False) are never trained on: they
   carry no policy, value or entropy loss and their rewards are ignored.
 - **Hand-over.** Because the GRU runs on every step, at the hand-over ``pi_exp``'s state already
-  summarises the guided prefix of the episode ("history dependent", Section IV-C2), and PPO
-  re-runs the GRU over the same prefix, so acting and training see the same state. To start
-  ``pi_exp`` fresh at the hand-over instead, pass ``episode_start=True`` at that step (to ``act``,
-  which stores it); GAE cuts on ``dones``, not on episode starts, so nothing else changes.
+  summarises the guided prefix of the episode ("history dependent", Section IV-C2). PPO starts
+  each training chunk at an active row from the hidden state stored there, so acting and the
+  first epoch of training see the same state, and guided rows are never recomputed (gradients
+  are truncated at the hand-over, as at every chunk start). To start ``pi_exp`` fresh at the
+  hand-over instead, pass ``episode_start=True`` at that step (to ``act``, which stores it); GAE
+  cuts on ``dones``, not on episode starts, so nothing else changes.
 - **GAE with mixed control.** Advantages are computed per environment over its stored sequence.
   The lambda-trace of an active step continues only into an active step of the same episode; at
   a switch back to guided control the step bootstraps on the critic's value of the next state
@@ -103,7 +105,7 @@ class RecurrentPolicy(nn.Module):
     ) -> None:
         super().__init__()
         self.encoder = ImageEncoder(obs_shape, embed_dim=embed_dim, arch=arch)
-        self.gru = nn.GRUCell(embed_dim, hidden_size)
+        self.gru = nn.GRU(embed_dim, hidden_size)  # time-major; one step at a time in act
         for name, param in self.gru.named_parameters():
             if "bias" in name:
                 nn.init.constant_(param, 0.0)
@@ -127,23 +129,31 @@ class RecurrentPolicy(nn.Module):
         The incoming hidden state is zeroed where ``episode_start`` (CleanRL's ``1 - done``).
         """
         x = self.encoder(obs)
-        h = self.gru(x, hidden * (1.0 - episode_start.float())[:, None])
+        h_in = hidden * (1.0 - episode_start.float())[:, None]
+        h = self.gru(x[None], h_in[None])[0][0]
         logits, value = self._heads(h, x)
         return logits, value, h
 
     def unroll(
         self, obs: torch.Tensor, hidden: torch.Tensor, episode_start: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Run sequences [L, M, H, W, C] from initial states [M, hidden]: logits, values [L, M]."""
+        """Run sequences [L, M, H, W, C] from initial states [M, hidden]: logits, values [L, M].
+
+        Sequences whose episode starts lie only on their first row run through the fused GRU
+        in one call; otherwise the state is masked step by step.
+        """
         length, m = obs.shape[:2]
         x = self.encoder(obs.reshape(length * m, *obs.shape[2:])).view(length, m, -1)
         keep = 1.0 - episode_start.float()
-        h = hidden
-        outs = []
-        for t in range(length):
-            h = self.gru(x[t], h * keep[t][:, None])
-            outs.append(h)
-        return self._heads(torch.stack(outs), x)
+        h = hidden * keep[0][:, None]
+        if not bool(episode_start[1:].any()):
+            out = self.gru(x, h[None])[0]
+        else:
+            steps = [self.gru(x[:1], h[None])[0][0]]
+            for t in range(1, length):
+                steps.append(self.gru(x[t : t + 1], (steps[-1] * keep[t][:, None])[None])[0][0])
+            out = torch.stack(steps)
+        return self._heads(out, x)
 
 
 def compute_gae(
@@ -201,25 +211,31 @@ class RolloutStore:
 
     def __init__(self) -> None:
         self.rows: list[tuple[np.ndarray, ...]] = []
+        self._n_active = 0  # running total, so ready() costs nothing per step
 
     def __len__(self) -> int:
         return len(self.rows)
 
     def add(self, row: tuple[np.ndarray, ...]) -> None:
         self.rows.append(row)
+        self._n_active += int(row[6].sum())
 
     def n_trainable(self) -> int:
         """Active steps among all rows but the last (which only supplies a bootstrap value)."""
-        return int(sum(row[6].sum() for row in self.rows[:-1]))
+        if not self.rows:
+            return 0
+        return self._n_active - int(self.rows[-1][6].sum())
 
     def stacked(self) -> Rollout:
         return Rollout(*(np.stack(col) for col in zip(*self.rows, strict=True)))
 
     def keep_last(self) -> None:
         self.rows = self.rows[-1:]
+        self._n_active = sum(int(row[6].sum()) for row in self.rows)
 
     def clear(self) -> None:
         self.rows = []
+        self._n_active = 0
 
 
 class RecurrentPPO:
@@ -401,47 +417,70 @@ class RecurrentPPO:
 
     # -- training ----------------------------------------------------------------------------
 
-    def _chunks(self, t_len: int, n_envs: int) -> tuple[np.ndarray, np.ndarray]:
-        """(env, start) of every chunk of ``seq_len`` trainable rows of every env column."""
-        starts = np.arange(0, t_len, self.config.seq_len)
-        env_idx = np.repeat(np.arange(n_envs), len(starts))
-        start_idx = np.tile(starts, n_envs)
-        return env_idx, start_idx
-
-    def _chunk_index(
-        self, env_idx: np.ndarray, start_idx: np.ndarray, t_len: int
+    def _chunks(
+        self, mask: np.ndarray, breaks: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Time and env indices [L, M] of chunks and the mask of rows inside the rollout."""
-        tt = start_idx[None, :] + np.arange(self.config.seq_len)[:, None]
-        valid = tt < t_len
-        return np.minimum(tt, t_len - 1), np.broadcast_to(env_idx, tt.shape), valid
+        """(env, start, length) of the chunks that cover the True rows of ``mask`` [T, B].
+
+        Each run of consecutive True rows of an env column, cut again before every row of
+        ``breaks`` (episode starts), is split into pieces of at most ``seq_len`` rows. A piece
+        is re-run from the hidden state stored at its first row, so rows outside the mask
+        (guided steps) are never recomputed, and no piece has an episode start after its first
+        row, so the fused GRU runs it in one call.
+        """
+        seq = self.config.seq_len
+        t_len = mask.shape[0]
+        prev = np.zeros_like(mask)
+        prev[1:] = mask[:-1]
+        begin = mask & (~prev | breaks)
+        flat_begin = begin.T.ravel()  # env-major: segments never cross env columns
+        seg_of_row = np.cumsum(flat_begin)[mask.T.ravel()] - 1
+        lengths = np.bincount(seg_of_row, minlength=int(flat_begin.sum()))
+        run_b, run_t = np.divmod(np.flatnonzero(flat_begin), t_len)
+        pieces = (lengths + seq - 1) // seq
+        env_idx = np.repeat(run_b, pieces)
+        first = np.repeat(run_t, pieces)
+        offset = np.arange(pieces.sum()) - np.repeat(np.cumsum(pieces) - pieces, pieces)
+        start_idx = first + offset * seq
+        length = np.minimum(seq, np.repeat(run_t + lengths, pieces) - start_idx)
+        return env_idx, start_idx, length
+
+    @staticmethod
+    def _chunk_index(
+        env_idx: np.ndarray, start_idx: np.ndarray, length: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Time and env indices [L, M] of chunks (padded to the longest) and their valid mask."""
+        steps = np.arange(int(length.max()))[:, None]
+        valid = steps < length[None, :]
+        tt = start_idx[None, :] + np.minimum(steps, length[None, :] - 1)
+        return tt, np.broadcast_to(env_idx, tt.shape), valid
 
     def _unroll(
-        self, ro: Rollout, tt: np.ndarray, bb: np.ndarray, start_idx: np.ndarray, env_idx
+        self, ro: Rollout, tt: np.ndarray, bb: np.ndarray
     ) -> tuple[torch.Tensor, torch.Tensor]:
         dev = self.device
         obs = torch.as_tensor(ro.obs[tt, bb], device=dev)
-        h0 = torch.as_tensor(ro.hidden_in[start_idx, env_idx], device=dev)
+        h0 = torch.as_tensor(ro.hidden_in[tt[0], bb[0]], device=dev)
         starts = torch.as_tensor(ro.episode_starts[tt, bb], device=dev)
         return self.policy.unroll(obs, h0, starts)
 
     @torch.no_grad()
-    def evaluate_store(self) -> tuple[np.ndarray, np.ndarray]:
-        """Log-probs of the stored actions and values [T, B], re-run as ``update`` does.
+    def evaluate_store(self, active_only: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """Log-probs of the stored actions and values [T, B], re-run in chunks as ``update`` does.
 
-        Before any gradient step they equal what ``act`` returned: a check that chunked re-runs
-        from stored hidden states reproduce the acting recurrence.
+        ``active_only``: the chunks of ``update`` (active rows only, 0 elsewhere); otherwise
+        every row in chunks of ``seq_len``. Before any gradient step they equal what ``act``
+        returned: a check that re-runs from stored hidden states reproduce the recurrence.
         """
         ro = self.store.stacked()
-        t_len, n_envs = ro.actions.shape
-        env_idx, start_idx = self._chunks(t_len, n_envs)
-        tt, bb, valid = self._chunk_index(env_idx, start_idx, t_len)
-        logits, values = self._unroll(ro, tt, bb, start_idx, env_idx)
+        mask = ro.active if active_only else np.ones_like(ro.active)
+        tt, bb, valid = self._chunk_index(*self._chunks(mask, ro.episode_starts))
+        logits, values = self._unroll(ro, tt, bb)
         lp = torch.log_softmax(logits, -1).gather(
-            -1, torch.as_tensor(ro.actions[tt, bb])[..., None]
+            -1, torch.as_tensor(ro.actions[tt, bb], device=self.device)[..., None]
         )
-        out_lp = np.zeros((t_len, n_envs), dtype=np.float32)
-        out_v = np.zeros((t_len, n_envs), dtype=np.float32)
+        out_lp = np.zeros(ro.actions.shape, dtype=np.float32)
+        out_v = np.zeros(ro.actions.shape, dtype=np.float32)
         out_lp[tt[valid], bb[valid]] = lp[..., 0].cpu().numpy()[valid]
         out_v[tt[valid], bb[valid]] = values.cpu().numpy()[valid]
         return out_lp, out_v
@@ -454,16 +493,11 @@ class RecurrentPPO:
                 "RecurrentPPO.update: no active steps stored (record steps with active=True)"
             )
         ro = self.store.stacked()
-        t_len = ro.actions.shape[0] - 1  # the last row only bootstraps
-        n_envs = ro.actions.shape[1]
         adv, ret = compute_gae(
             ro.rewards[:-1], ro.values, ro.dones[:-1], ro.active, cfg.gamma, cfg.gae_lambda
         )
-        env_idx, start_idx = self._chunks(t_len, n_envs)
-        tt_all, _, valid_all = self._chunk_index(env_idx, start_idx, t_len)
-        n_active = (ro.active[:-1][tt_all, env_idx[None, :]] & valid_all).sum(axis=0)
-        keep = n_active > 0
-        env_idx, start_idx, n_active = env_idx[keep], start_idx[keep], n_active[keep]
+        # The last row only supplies the bootstrap value.
+        env_idx, start_idx, length = self._chunks(ro.active[:-1], ro.episode_starts[:-1])
 
         dev = self.device
         stats: dict[str, list[float]] = {
@@ -471,14 +505,13 @@ class RecurrentPPO:
         }
         for _ in range(cfg.epochs):
             order = torch.randperm(len(env_idx), generator=self._gen).numpy()
-            begin = np.cumsum(n_active[order]) - n_active[order]
+            begin = np.cumsum(length[order]) - length[order]
             groups = begin // cfg.minibatch_size
             for g in np.unique(groups):
                 sel = order[groups == g]
-                tt, bb, valid = self._chunk_index(env_idx[sel], start_idx[sel], t_len)
-                mask_np = valid & ro.active[tt, bb]
-                mask = torch.as_tensor(mask_np, device=dev)
-                logits, values = self._unroll(ro, tt, bb, start_idx[sel], env_idx[sel])
+                tt, bb, valid = self._chunk_index(env_idx[sel], start_idx[sel], length[sel])
+                mask = torch.as_tensor(valid, device=dev)
+                logits, values = self._unroll(ro, tt, bb)
                 log_probs = torch.log_softmax(logits, dim=-1)
                 actions = torch.as_tensor(ro.actions[tt, bb], device=dev)
                 new_lp = log_probs.gather(-1, actions[..., None])[..., 0][mask]
