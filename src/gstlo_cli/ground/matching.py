@@ -313,3 +313,29 @@ def grounding_accuracy(symbols: Sequence[str], important_truth: Iterable[Collect
         return 0.0
     found = set().union(*map(set, important_truth)) if important_truth else set()
     return sum(1 for s in symbols if s in found) / len(symbols)
+
+
+def node_correspondence(
+    rebuilt: nx.DiGraph, task_fsm: nx.DiGraph, labeling: Mapping[int, str]
+) -> dict[str, list[str]]:
+    """rebuilt node -> the task FSM nodes a run is in after the same symbols (for people)."""
+    start = initial_node(task_fsm)
+    out: dict[str, list[str]] = {}
+    current = {initial_node(rebuilt): {start}}
+    for node in nx.topological_sort(rebuilt):
+        if node not in current:
+            continue
+        here = current[node]
+        out[node] = sorted(here - {start}) if node != initial_node(rebuilt) else [start]
+        for child in rebuilt.successors(node):
+            if child == accepting_node(rebuilt):
+                continue
+            symbol = labeling.get(int(rebuilt.nodes[child]["state"]))
+            nxt = {
+                w
+                for u in here
+                for w in task_fsm.successors(u)
+                if symbol is not None and task_fsm.nodes[w].get("symbol") == symbol
+            }
+            current[child] = nxt
+    return out

@@ -1,0 +1,427 @@
+"""Running a grounding job end to end: environments, learner, evaluator, run directory.
+
+``GroundJob`` says what to run (environment and its options, tasks, seed, budget); ``run_job``
+runs the learner of Algorithm 1 in chunks between checkpoints, writes metrics at regular step
+intervals, and ends with a ``summary``: the rebuilt FSMs matched to the task FSMs, the labeling
+(with candidates when ambiguous), and the evaluator's judgement.
+
+Checkpoints: every ``checkpoint_every`` environment steps the learner abandons its episodes in
+progress (``Grounder.restart_episodes``) and its whole state is saved. A run resumed from that
+checkpoint therefore follows exactly the path of the uninterrupted run and ends where it ends.
+A checkpoint written on Ctrl-C is taken between two scheduled ones: resuming from it continues
+the same learner, but not bit for bit the uninterrupted path (its episodes restart early).
+
+The evaluator (``TruthRecorder``, ``summary``) reads true labels; the learner never does.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gstlo_cli.evaluate.rundir import (
+    RunDirError,
+    append_jsonl,
+    atomic_torch_save,
+    atomic_write_json,
+    atomic_write_text,
+    load_checkpoint,
+    read_json,
+    read_jsonl,
+)
+
+RUN_FORMAT = "gstlo-run/1"
+
+
+@dataclass
+class GroundJob:
+    """What a grounding run does; saved as ``run.json`` in its run directory."""
+
+    env: str = "letter"
+    env_options: dict[str, Any] = field(default_factory=dict)
+    tasks: list[str] = field(default_factory=list)
+    seed: int = 0
+    steps: int = 200_000
+    """Environment-step budget (every step counts, FF guidance included)."""
+    num_envs: int = 16
+    """Parallel episodes per task."""
+    checkpoint_every: int = 50_000
+    """Environment steps between checkpoints."""
+    method: str = "gstlo"
+
+    def to_json(self) -> dict[str, Any]:
+        return {"format": RUN_FORMAT, **dataclasses.asdict(self)}
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> GroundJob:
+        if data.get("format") != RUN_FORMAT:
+            raise RunDirError(f"not a gstlo run (run.json format is not {RUN_FORMAT!r})")
+        fields = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in data.items() if k in fields})
+
+
+class Paths:
+    """The files of a run directory."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = Path(root)
+        self.job = self.root / "run.json"
+        self.config = self.root / "config.toml"
+        self.metrics = self.root / "metrics.jsonl"
+        self.checkpoint = self.root / "checkpoint.pt"
+        self.rebuilt_json = self.root / "rebuilt_fsm.json"
+        self.rebuilt_dot = self.root / "rebuilt_fsm.dot"
+        self.labeling = self.root / "labeling.pt"
+        self.labeling_json = self.root / "labeling.json"
+        self.summary = self.root / "summary.json"
+        self.plot = self.root / "accuracy.png"
+
+
+class Session:
+    """A grounding run in progress: envs, learner, evaluator and its run directory."""
+
+    def __init__(self, job: GroundJob, config: Any, root: Path) -> None:
+        from gstlo_cli.envs import make, make_vector
+        from gstlo_cli.evaluate.observer import TruthRecorder
+        from gstlo_cli.learn.grounder import Grounder
+
+        self.job = job
+        self.config = config
+        self.paths = Paths(root)
+        self.vec_envs = [
+            make_vector(job.env, job.num_envs, task, **job.env_options) for task in job.tasks
+        ]
+        # A separate environment of the same map, for the evaluator's questions only.
+        self.evaluator_env = make(job.env, **job.env_options)
+        self.symbols = tuple(self.evaluator_env.unwrapped.symbols)
+        self.recorder = TruthRecorder(self.symbols)
+        self.grounder = Grounder(self.vec_envs, job.tasks, config, job.seed, self.recorder)
+        self.started = time.perf_counter()
+
+    def close(self) -> None:
+        for env in self.vec_envs:
+            env.close()
+        self.evaluator_env.close()
+
+    # -- checkpoints -----------------------------------------------------------------------
+
+    def save_checkpoint(self) -> None:
+        state = {
+            "format": RUN_FORMAT,
+            "grounder": self.grounder.state_dict(),
+            "recorder": self.recorder.state_dict(),
+        }
+        atomic_torch_save(self.paths.checkpoint, state)
+
+    def load_checkpoint(self) -> None:
+        state = load_checkpoint(self.paths.checkpoint)
+        if not isinstance(state, dict) or state.get("format") != RUN_FORMAT:
+            raise RunDirError(f"{self.paths.checkpoint}: not a gstlo checkpoint")
+        try:
+            self.grounder.load_state_dict(state["grounder"])
+        except (KeyError, ValueError, RuntimeError) as exc:
+            raise RunDirError(
+                f"{self.paths.checkpoint}: cannot restore the learner: {exc}"
+            ) from None
+        self.recorder.load_state_dict(state["recorder"])
+
+    # -- the evaluator -----------------------------------------------------------------------
+
+    def labeling_function(self, labeling: dict[int, str], candidates: dict[str, list[int]]):
+        from gstlo_cli.ground.labeling import LabelingFunction
+
+        states = self.grounder.important_states
+        embeddings = (
+            np.stack([s["embedding"] for s in states])
+            if states
+            else np.zeros((0, self.grounder.representation.dim), dtype=np.float32)
+        )
+        return LabelingFunction(
+            self.grounder.representation,
+            embeddings,
+            labeling,
+            self.config.similarity,
+            candidates,
+        )
+
+    def _trajectories_per_task(self, fn, limit: int = 200) -> list[list[tuple]]:
+        """Stored trajectories as (important states per step, success bit), per task."""
+        per_task: list[list[tuple]] = [[] for _ in self.job.tasks]
+        trajectories = list(self.grounder.positive) + list(self.grounder.negative)
+        trajectories.sort(key=lambda tr: tr.episode_id)
+        chosen: list[Any] = []
+        for k in range(len(self.job.tasks)):
+            chosen += [tr for tr in trajectories if tr.task == k][-limit:]
+        if not chosen or not len(self.grounder.S_I):
+            return per_task
+        obs = np.concatenate([tr.obs for tr in chosen])
+        states = fn.states(obs)
+        start = 0
+        for tr in chosen:
+            n = len(tr.obs)
+            per_task[tr.task].append(
+                ([[s] if s >= 0 else [] for s in states[start : start + n]], tr.success)
+            )
+            start += n
+        return per_task
+
+    def evaluate(self, full: bool = False) -> dict[str, Any]:
+        """Matching, labeling and the evaluator's scores now. ``full`` adds the tables."""
+        from gstlo_cli.ground.matching import grounding_accuracy, match, naming_accuracy, rank
+
+        g = self.grounder
+        rebuilt = [(r.graph, r.frontier) for r in g.rebuilt]
+        matching = match(rebuilt, g.task_fsms)
+        truth = {i: self.recorder.truth_of_important(i) for i in range(len(g.S_I))}
+        candidates = matching.candidates()
+        consistency = None
+        if full and matching.fits:
+            probe = self.labeling_function(matching.labelings[0], candidates)
+            trajectories = self._trajectories_per_task(probe)
+            rank(matching, g.task_fsms, trajectories)
+            best = matching.best()
+            consistency = max(matching.scores) if matching.scores else None
+        else:
+            best = matching.best()
+        all_symbols = tuple(sorted(set(self.job_symbols())))
+        accuracy = grounding_accuracy(all_symbols, list(truth.values()))
+        naming = naming_accuracy(matching, truth) if matching.fits else 0.0
+        named = matching.named()
+        result: dict[str, Any] = {
+            "env_steps": g.env_steps,
+            "episodes": g.episodes,
+            "accuracy": accuracy,
+            "naming_accuracy": naming,
+            "success_rate": g.success_rate,
+            "important_states": len(g.S_I),
+            "labelings_fitting": len(matching.labelings),
+            "matching_exact": matching.exact,
+            "rebuilt_complete": matching.complete,
+            "named": len(named),
+            "symbols": len(all_symbols),
+            "losses": g.losses,
+        }
+        if not full:
+            return result
+        result["consistency"] = consistency
+        result["labeling"] = {
+            symbol: self._label_row(symbol, named, candidates, best, truth)
+            for symbol in all_symbols
+        }
+        result["important_state_table"] = [
+            {
+                "index": i,
+                "symbols_true": sorted(truth[i]),
+                "position": self.recorder.position_of_important(i),
+                "where": self._describe(self.recorder.position_of_important(i)),
+                "named_as": (best or {}).get(i),
+            }
+            for i in range(len(g.S_I))
+        ]
+        result["matching"] = {
+            "labelings": [{str(k): v for k, v in lab.items()} for lab in matching.labelings[:50]],
+            "scores": matching.scores[:50],
+            "truncated": matching.truncated or len(matching.labelings) > 50,
+        }
+        result["unambiguous"] = bool(
+            matching.fits and len(named) == len(all_symbols) and matching.complete
+        )
+        result["best_labeling"] = {str(k): v for k, v in (best or {}).items()}
+        result["candidates"] = candidates
+        return result
+
+    def job_symbols(self) -> tuple[str, ...]:
+        return self.grounder.symbols
+
+    def _describe(self, pos) -> str | None:
+        if pos is None:
+            return None
+        describe = getattr(self.evaluator_env.unwrapped, "describe", None)
+        return describe(tuple(pos)) if describe is not None else str(tuple(pos))
+
+    def _label_row(self, symbol, named, candidates, best, truth) -> dict[str, Any]:
+        if symbol in named:
+            state = named[symbol]
+            return {
+                "state": state,
+                "candidates": [state],
+                "where": self._describe(self.recorder.position_of_important(state)),
+                "correct": symbol in truth.get(state, ()),
+            }
+        cands = candidates.get(symbol, [])
+        return {
+            "state": None,
+            "candidates": cands,
+            "where": None,
+            "correct": None,
+            "best_guess": next((s for s, g in (best or {}).items() if g == symbol), None),
+        }
+
+    # -- writing results ---------------------------------------------------------------------
+
+    def write_outputs(self, summary: dict[str, Any]) -> None:
+        from gstlo_cli.tl.formats import to_dot, to_json_data
+
+        g = self.grounder
+        atomic_write_json(
+            self.paths.rebuilt_json,
+            [
+                {"task": t, "frontier": list(r.frontier), "fsm": to_json_data(r.graph)}
+                for t, r in zip(self.job.tasks, g.rebuilt, strict=True)
+            ],
+        )
+        atomic_write_text(
+            self.paths.rebuilt_dot,
+            "".join(
+                to_dot(r.graph, name=f"rebuilt{k}", label="state") for k, r in enumerate(g.rebuilt)
+            ),
+        )
+        best = {int(k): v for k, v in summary.get("best_labeling", {}).items()}
+        named = {
+            int(s["state"]): sym for sym, s in summary["labeling"].items() if s["state"] is not None
+        }
+        fn = self.labeling_function(
+            named if summary.get("unambiguous") else best, summary["candidates"]
+        )
+        fn.save(self.paths.labeling)
+        atomic_write_json(
+            self.paths.labeling_json,
+            {
+                "symbols": summary["labeling"],
+                "kappa": fn.kappa,
+                "ambiguous": not summary.get("unambiguous", False),
+            },
+        )
+        atomic_write_json(self.paths.summary, summary)
+        plot_accuracy(self.paths.metrics, self.paths.plot)
+
+
+def plot_accuracy(metrics_path: Path, out: Path) -> None:
+    """PNG of grounding / naming accuracy and success rate against environment steps."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    records = read_jsonl(metrics_path)
+    fig, ax = plt.subplots(figsize=(6, 3.6), dpi=100)
+    if records:
+        x = [r["env_steps"] for r in records]
+        for key, label in (
+            ("accuracy", "grounding accuracy"),
+            ("naming_accuracy", "naming accuracy"),
+            ("success_rate", "success rate"),
+        ):
+            ax.plot(x, [r.get(key, 0.0) for r in records], label=label)
+    ax.set_xlabel("environment steps")
+    ax.set_ylim(-0.02, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png")
+    plt.close(fig)
+    from gstlo_cli.evaluate.rundir import atomic_write_bytes
+
+    atomic_write_bytes(out, buffer.getvalue())
+
+
+ProgressHook = Callable[[dict[str, Any]], None]
+
+
+def run_session(
+    session: Session,
+    on_progress: ProgressHook | None = None,
+    should_stop: Callable[[], bool] | None = None,
+) -> tuple[dict[str, Any], bool]:
+    """Run to the budget (or until fully rebuilt / stopped); returns (summary, stopped)."""
+    job, g, paths = session.job, session.grounder, session.paths
+
+    def on_metrics(_: dict[str, Any]) -> None:
+        record = session.evaluate(full=False)
+        record["wall_seconds"] = g.metrics()["wall_seconds"]
+        append_jsonl(paths.metrics, record)
+        if on_progress is not None:
+            on_progress({**g.metrics(), **record})
+
+    stopped = False
+    while g.env_steps < job.steps and not g.done:
+        next_checkpoint = (g.env_steps // job.checkpoint_every + 1) * job.checkpoint_every
+        target = min(next_checkpoint, job.steps)
+        g.run(target, on_metrics=on_metrics, should_stop=should_stop)
+        if should_stop is not None and should_stop():
+            stopped = True
+            break
+        if g.env_steps >= next_checkpoint:
+            g.restart_episodes()
+            session.save_checkpoint()
+    session.save_checkpoint()
+    summary = session.evaluate(full=True)
+    summary["wall_seconds"] = g.metrics()["wall_seconds"]
+    summary["run_dir"] = str(paths.root)
+    summary["tasks"] = list(job.tasks)
+    summary["env"] = job.env
+    summary["stopped"] = stopped
+    summary["budget_exhausted"] = not g.done and g.env_steps >= job.steps
+    append_jsonl(paths.metrics, {k: summary[k] for k in _METRIC_KEYS if k in summary})
+    session.write_outputs(summary)
+    if on_progress is not None:
+        on_progress({**g.metrics(), **summary})
+    return summary, stopped
+
+
+_METRIC_KEYS = (
+    "env_steps",
+    "episodes",
+    "accuracy",
+    "naming_accuracy",
+    "success_rate",
+    "important_states",
+    "labelings_fitting",
+    "named",
+    "symbols",
+    "losses",
+    "wall_seconds",
+)
+
+
+def start_run(job: GroundJob, config: Any, root: Path) -> Session:
+    """A new run directory (refusing a non-empty one) and its session."""
+    root = Path(root)
+    if root.exists() and any(root.iterdir()):
+        raise RunDirError(f"{root}: the run directory exists and is not empty (use --resume)")
+    root.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(root / "run.json", job.to_json())
+    atomic_write_text(root / "config.toml", config.to_toml())
+    return Session(job, config, root)
+
+
+def resume_run(root: Path) -> Session:
+    """The session of an existing run directory, restored from its last checkpoint."""
+    from gstlo_cli.learn.config import LearnerConfig
+
+    root = Path(root)
+    if not root.is_dir():
+        raise RunDirError(f"{root}: no such run directory")
+    job = GroundJob.from_json(read_json(root / "run.json", "run description"))
+    try:
+        config = LearnerConfig.load(root / "config.toml")
+    except FileNotFoundError:
+        raise RunDirError(f"{root / 'config.toml'}: missing (learner config)") from None
+    session = Session(job, config, root)
+    if (root / "checkpoint.pt").exists():
+        session.load_checkpoint()
+    # Metrics written after the checkpoint will be written again by the resumed run.
+    steps = session.grounder.env_steps
+    kept = [r for r in read_jsonl(session.paths.metrics) if r.get("env_steps", 0) <= steps]
+    atomic_write_text(session.paths.metrics, "".join(json.dumps(r) + "\n" for r in kept))
+    return session

@@ -1,0 +1,126 @@
+"""The evaluator's record of true labels, kept apart from the learner (DESIGN.md sections 4, 7).
+
+The grounder hands every raw ``info`` of its vector environments to an observer and never reads
+them itself. :class:`TruthRecorder` keeps, for every state of every episode, the true label set
+(as a bit mask over the map's symbols) and the agent's position, so that an important state
+found at ``(episode_id, t)`` can be judged later: which symbols truly hold there, and where on
+the map it is.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from gstlo_cli.learn.grounder import Observer
+
+
+class TruthRecorder(Observer):
+    """Records true labels and positions per (episode, state) from the vector env infos.
+
+    Expects the layout of ``gstlo_cli.envs.make_vector``: ``info["labels"]`` bool [B, S] and
+    ``info["agent_pos"]`` int [B, 2] of the returned observation, and ``info["final_info"]`` with
+    the same keys for the last state of episodes that ended at this step.
+    """
+
+    def __init__(self, symbols: Sequence[str]) -> None:
+        self.symbols = tuple(symbols)
+        if len(self.symbols) > 62:
+            raise ValueError("TruthRecorder keeps label sets as 64-bit masks: at most 62 symbols")
+        self._weights = (1 << np.arange(len(self.symbols), dtype=np.int64)).astype(np.int64)
+        # Append-only log of (episode, t, label mask, row, col), one numpy block per vector step;
+        # indexed lazily when the evaluator asks.
+        self._blocks: list[np.ndarray] = []
+        self._index: dict[tuple[int, int], tuple[int, int, int]] | None = None
+        self.important: dict[int, tuple[int, int]] = {}
+        """S_I index -> (episode_id, t) of its representative observation."""
+
+    def _log(self, episodes, steps, labels, positions) -> None:
+        masks = np.asarray(labels, dtype=bool).astype(np.int64) @ self._weights
+        block = np.empty((len(masks), 5), dtype=np.int64)
+        block[:, 0] = episodes
+        block[:, 1] = steps
+        block[:, 2] = masks
+        block[:, 3:] = np.asarray(positions, dtype=np.int64).reshape(len(masks), 2)
+        self._blocks.append(block)
+        self._index = None
+
+    def on_reset(self, task: int, episode_ids: np.ndarray, infos: dict) -> None:
+        self._log(episode_ids, 0, infos["labels"], infos["agent_pos"])
+
+    def on_step(
+        self,
+        task: int,
+        episode_ids: np.ndarray,
+        steps: np.ndarray,
+        ended: np.ndarray,
+        new_episode_ids: np.ndarray,
+        infos: dict,
+    ) -> None:
+        ended = np.asarray(ended, dtype=bool)
+        going = ~ended
+        labels = np.asarray(infos["labels"], dtype=bool)
+        positions = np.asarray(infos["agent_pos"])
+        self._log(episode_ids[going], steps[going], labels[going], positions[going])
+        if ended.any():
+            final = infos["final_info"]
+            last_labels = np.asarray(final["labels"], dtype=bool)[ended]
+            last_pos = np.asarray(final["agent_pos"])[ended]
+            self._log(episode_ids[ended], steps[ended], last_labels, last_pos)
+            self._log(new_episode_ids[ended], 0, labels[ended], positions[ended])
+
+    def _lookup(self, episode_id: int, t: int) -> tuple[int, int, int]:
+        if self._index is None:
+            rows = np.concatenate(self._blocks) if self._blocks else np.zeros((0, 5), np.int64)
+            self._index = {(int(r[0]), int(r[1])): (int(r[2]), int(r[3]), int(r[4])) for r in rows}
+        return self._index[(int(episode_id), int(t))]
+
+    def on_important_state(self, index: int, episode_id: int, t: int, task: int) -> None:
+        self.important[int(index)] = (int(episode_id), int(t))
+
+    # -- what the evaluator asks -------------------------------------------------------------
+
+    def labels_at(self, episode_id: int, t: int) -> frozenset[str]:
+        mask = self._lookup(episode_id, t)[0]
+        return frozenset(s for j, s in enumerate(self.symbols) if mask >> j & 1)
+
+    def position_at(self, episode_id: int, t: int) -> tuple[int, int]:
+        _, row, col = self._lookup(episode_id, t)
+        return row, col
+
+    def truth_of_important(self, index: int) -> frozenset[str]:
+        """The symbols that truly hold in important state ``index`` (empty if unknown)."""
+        where = self.important.get(index)
+        return self.labels_at(*where) if where is not None else frozenset()
+
+    def position_of_important(self, index: int) -> tuple[int, int] | None:
+        where = self.important.get(index)
+        return self.position_at(*where) if where is not None else None
+
+    def state_dict(self) -> dict:
+        """Only what judging important states needs (their provenance and truth)."""
+        return {
+            "symbols": list(self.symbols),
+            "important": {
+                str(i): {
+                    "episode_id": e,
+                    "t": t,
+                    "labels": sorted(self.labels_at(e, t)),
+                    "agent_pos": list(self.position_at(e, t)),
+                }
+                for i, (e, t) in self.important.items()
+            },
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore judged important states (episodes themselves are not kept in checkpoints)."""
+        columns = {sym: j for j, sym in enumerate(self.symbols)}
+        for key, item in state.get("important", {}).items():
+            e, t = int(item["episode_id"]), int(item["t"])
+            self.important[int(key)] = (e, t)
+            labels = np.zeros((1, len(self.symbols)), dtype=bool)
+            for sym in item["labels"]:
+                if sym in columns:
+                    labels[0, columns[sym]] = True
+            self._log([e], [t], labels, [item["agent_pos"]])
