@@ -152,7 +152,6 @@ def small_config(**overrides) -> LearnerConfig:
     )
     cfg.representation.warmup_steps = 60
     cfg.representation.batch_size = 64
-    cfg.importance.steps_per_round = 10
     cfg.importance.max_trajectories = 32
     cfg.ff.updates_per_round = 5
     cfg.ff.batch_size = 64

@@ -45,7 +45,9 @@ class LearnerConfig:
     """Hyperparameters of the GSTLO learner (Algorithm 1); defaults follow the paper."""
 
     train_every: int = 5
-    """T: completed episodes (over all parallel environments) between training periods."""
+    """T: completed episodes per parallel environment between training periods (a period
+    starts after T x (number of environments over all tasks) completed episodes; the paper
+    runs one episode at a time)."""
     rounds_without_discovery: int = 20
     """K: conditioned trajectories at the working node without a new next state before it is
     fully discovered (Section IV-B: "collecting K more trajectories ...")."""

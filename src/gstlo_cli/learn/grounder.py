@@ -129,7 +129,6 @@ class _TaskRun:
         self.failed = np.zeros(n, dtype=bool)
         self.cond_index = np.full(n, -1, dtype=np.int64)
         self.node = np.array(["v0"] * n, dtype=object)
-        self.explore_start = np.ones(n, dtype=bool)
         self.hidden: Any = None
 
     def grow(self) -> None:
@@ -223,8 +222,10 @@ class Grounder:
         self._since_metrics = 0
         self._recent = [deque(maxlen=100) for _ in tasks]
         self._node_stats = [{"arrivals": 0, "leaf_hits": 0, "positives": 0} for _ in tasks]
+        self._pending: list[list[ImportantState]] = [[] for _ in tasks]
         self._losses: dict[str, float] = {}
         self._runs: list[_TaskRun] | None = None
+        self._period = cfg.train_every * sum(int(e.num_envs) for e in envs)
         self._wall = 0.0
         self.log: list[dict[str, Any]] = []
         """Discovery / expansion events in order (JSON-able)."""
@@ -307,7 +308,7 @@ class Grounder:
                     break
                 for k in range(len(self.tasks)):
                     self._step_task(k)
-                if self._since_round >= self.config.train_every:
+                if self._since_round >= self._period:
                     self._since_round = 0
                     self._train_round()
                 if on_metrics is not None and self._since_metrics >= self.config.metrics_every:
@@ -322,6 +323,8 @@ class Grounder:
     def restart_episodes(self) -> None:
         """Abandon the episodes in progress and reset every environment (see module docstring)."""
         self._runs = None
+        for p in self.explorers:
+            p.clear()
 
     def _reset_all(self) -> None:
         cfg = self.config
@@ -363,7 +366,6 @@ class Grounder:
         run.failed[mask] = False
         run.cond_index[mask] = 0 if not path else -1
         run.node[mask] = node
-        run.explore_start[mask] = True
 
     def _guided(self, run: _TaskRun) -> np.ndarray:
         return (run.stage < run.path_len) & ~run.failed
@@ -383,12 +385,11 @@ class Grounder:
         explore = ~guided
         ppo = self.explorers[k] if self.explorers else None
         if ppo is not None:
-            ppo_actions, run.hidden = ppo.act(run.obs, run.hidden, run.explore_start & explore)
+            ppo_actions, run.hidden, extras = ppo.act(run.obs, run.hidden, run.t == 0)
             actions[explore] = ppo_actions[explore]
         else:
             random_actions = self.rng.integers(0, self.n_actions, size=n)
             actions[explore] = random_actions[explore]
-        run.explore_start[explore] = False
 
         next_obs, rewards, term, trunc, infos = env.step(actions)
         ended = np.asarray(term, dtype=bool) | np.asarray(trunc, dtype=bool)
@@ -404,11 +405,13 @@ class Grounder:
         run.t += 1
         run.ep_obs[rows, run.t] = reached
         if ppo is not None:
-            ppo.store(
+            ppo.record(
+                run.obs,
                 actions,
                 np.where(success, cfg.success_reward, 0.0).astype(np.float32),
                 ended,
                 explore,
+                extras,
             )
         self._advance_stages(run, reached, guided if cfg.guidance == "ff" else None)
 
@@ -425,7 +428,7 @@ class Grounder:
         self.env_steps += n
         self._since_metrics += n
         if ppo is not None and ppo.ready():
-            self._losses.update(ppo.update(run.obs, run.hidden))
+            self._losses.update(ppo.update())
 
     def _advance_stages(
         self, run: _TaskRun, reached: np.ndarray, guided: np.ndarray | None
@@ -446,11 +449,9 @@ class Grounder:
         run.stage_steps[arrived] = 0
         done_path = arrived[run.stage[arrived] >= run.path_len[arrived]]
         run.cond_index[done_path] = run.t[done_path]
-        run.explore_start[done_path] = True
         if guided is not None:
             late = idx[~hit][run.stage_steps[idx[~hit]] > cfg.stage_step_limit]
             run.failed[late] = True
-            run.explore_start[late] = True
 
     def _finish(self, k: int, run: _TaskRun, i: int, success: bool) -> None:
         t = int(run.t[i])
@@ -560,30 +561,33 @@ class Grounder:
                     table[in_pos], values, icfg.kappa, cfg.similarity, exclude=exclude
                 )
             ]
-            found = [self._add_important(k, node, table, table_src, int(r)) for r in chosen]
-            found = [f for f in found if f is not None]
+            found = [self._add_pending(k, node, table, table_src, int(r)) for r in chosen]
             if fsm.record_discovery(found):
-                self._event(k, "discovered", node=node, states=found)
+                self._event(k, "discovered", node=node, candidates=found)
         if fsm.working_node is None:
             return
         # Expansion (lines 30-35).
         if fsm.stale and stats["positives"] >= cfg.min_positive_per_node:
             cand = fsm.discovered.get(node, [])
+            pending = self._pending[k]
             if cand and depth < self.max_depth:
+                cand_emb = self.representation.embed(np.stack([pending[j].obs for j in cand]))
                 cuts = [
                     self.representation.embed_unique(t.obs[t.cond_index :])
                     for t in choose(pos_all, 4 * icfg.max_trajectories, self.rng)
                 ]
                 decision = next_states(
-                    self._si_emb[cand],
+                    cand_emb,
                     cuts,
                     cfg.similarity,
                     icfg,
                     completing_allowed=(depth + 1) in self.word_lengths[k],
                     continuing_allowed=any(w > depth + 1 for w in self.word_lengths[k]),
                 )
-                if decision.next:
-                    children = [cand[j] for j in decision.next]
+                children = [self._commit(k, pending[cand[j]]) for j in decision.next]
+                children = [c for c in children if c is not None]
+                if children:
+                    fsm.discovered[node] = list(children)
                     names = fsm.expand(children, self.rng)
                     self._event(
                         k,
@@ -603,6 +607,7 @@ class Grounder:
 
     def _new_working_node(self, k: int) -> None:
         self._node_stats[k] = {"arrivals": 0, "leaf_hits": 0, "positives": 0}
+        self._pending[k] = []
         if self.config.importance.reset_per_node:
             self.importance[k].reset()
         if self.rebuilt[k].working_node is not None:
@@ -632,31 +637,49 @@ class Grounder:
         self._table_trajs = trajs
         return table, src, ids
 
-    def _add_important(
+    def _add_pending(
         self, k: int, node: str, table: np.ndarray, src: list[tuple[int, int]], row: int
-    ) -> int | None:
-        """Index of the candidate in ``S_I``; added when no existing state is similar."""
+    ) -> int:
+        """Index of a candidate among the working node's pending candidates (added if new).
+
+        Decision: candidates join ``S_I`` only when the node is expanded and they are chosen
+        as its next states (``_commit``), so spurious early candidates never take an FF head.
+        """
+        pending = self._pending[k]
         z = table[row]
+        if pending:
+            sims = self.representation.embed(np.stack([p.obs for p in pending])) @ z
+            best = int(np.argmax(sims))
+            if sims[best] >= self.config.similarity:
+                return best
+        j, local = src[row]
+        traj = self._table_trajs[j]
+        t = traj.cond_index + local
+        pending.append(
+            ImportantState(
+                index=-1,
+                obs=traj.obs[t].copy(),
+                episode_id=traj.episode_id,
+                t=int(t),
+                task=k,
+                node=node,
+                env_steps=self.env_steps,
+            )
+        )
+        return len(pending) - 1
+
+    def _commit(self, k: int, cand: ImportantState) -> int | None:
+        """``S_I`` index of a chosen next state: an existing similar one, or a new entry."""
+        z = self.representation.embed(cand.obs[None])[0]
         if len(self._si_emb):
             sims = self._si_emb @ z
             best = int(np.argmax(sims))
             if sims[best] >= self.config.similarity:
                 return best
         if len(self.S_I) >= self.n_heads:
-            self._event(k, "S_I_full", node=node)
+            self._event(k, "S_I_full", node=cand.node)
             return None
-        j, local = src[row]
-        traj = self._table_trajs[j]
-        t = traj.cond_index + local
-        entry = ImportantState(
-            index=len(self.S_I),
-            obs=traj.obs[t].copy(),
-            episode_id=traj.episode_id,
-            t=int(t),
-            task=k,
-            node=node,
-            env_steps=self.env_steps,
-        )
+        entry = dataclasses.replace(cand, index=len(self.S_I), env_steps=self.env_steps)
         self.S_I.append(entry)
         self._si_emb = np.concatenate([self._si_emb, z[None].astype(np.float32)])
         if self.observer is not None:
@@ -699,6 +722,10 @@ class Grounder:
             "since_metrics": self._since_metrics,
             "recent": [list(map(bool, d)) for d in self._recent],
             "node_stats": [dict(s) for s in self._node_stats],
+            "pending": [
+                [{k: v for k, v in dataclasses.asdict(c).items() if k != "obs"} for c in p]
+                for p in self._pending
+            ],
             "losses": dict(self._losses),
             "rebuilt": [r.to_json() for r in self.rebuilt],
             "important_states": [
@@ -713,10 +740,16 @@ class Grounder:
             "si_obs": torch.from_numpy(np.stack([s.obs for s in self.S_I]))
             if self.S_I
             else torch.zeros((0, *self.obs_shape), dtype=torch.uint8),
+            "pending_obs": [
+                torch.from_numpy(np.stack([c.obs for c in p]))
+                if p
+                else torch.zeros((0, *self.obs_shape), dtype=torch.uint8)
+                for p in self._pending
+            ],
             "representation": self.representation.state_dict(),
             "ff": self.ff.state_dict(),
             "importance": [imp.state_dict() for imp in self.importance],
-            "explorers": [p.state_dict() for p in self.explorers],
+            "explorers": [p.state_dict(include_rollout=False) for p in self.explorers],
             "positive": _tensors(self.positive.state_dict()),
             "negative": _tensors(self.negative.state_dict()),
             "torch_rng": torch.get_rng_state(),
@@ -738,6 +771,10 @@ class Grounder:
         self._since_metrics = int(meta["since_metrics"])
         self._recent = [deque(d, maxlen=100) for d in meta["recent"]]
         self._node_stats = [dict(s) for s in meta["node_stats"]]
+        self._pending = [
+            [ImportantState(obs=o.numpy()[i].copy(), **d) for i, d in enumerate(p)]
+            for p, o in zip(meta["pending"], state["pending_obs"], strict=True)
+        ]
         self._losses = dict(meta["losses"])
         self.rebuilt = [RebuiltFSM.from_json(r) for r in meta["rebuilt"]]
         si_obs = state["si_obs"].numpy()

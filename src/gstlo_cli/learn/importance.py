@@ -53,7 +53,7 @@ class ImportanceConfig:
     "position" in the segment after repeats are removed (eq. 6 / 5 as printed)."""
     lr: float = 1e-3
     """Adam learning rate."""
-    steps_per_round: int = 20
+    steps_per_round: int = 50
     """Gradient steps of eq. 5 per training period T (Algorithm 1, line 18)."""
     pairs_per_step: int = 128
     """(positive, negative) segment pairs per gradient step."""
