@@ -167,12 +167,29 @@ def make_grounder(task="a;b", seed=0, scramble=False, observer=None, **cfg) -> G
     return Grounder(env, [task], small_config(**cfg), seed=seed, observer=observer)
 
 
-def test_label_blindness_identical_learning():
+def small_ppo(cfg: LearnerConfig) -> LearnerConfig:
+    cfg.exploration = "ppo"
+    cfg.ppo.steps_per_update = 256
+    cfg.ppo.minibatch_size = 128
+    cfg.ppo.seq_len = 16
+    cfg.ppo.epochs = 1
+    return cfg
+
+
+@pytest.mark.parametrize("exploration", ["random", "ppo"])
+def test_label_blindness_identical_learning(exploration):
+    """Scrambling info["labels"] / info["agent_pos"] changes nothing the learner does."""
     torch.set_num_threads(1)
     runs = []
     for scramble in (False, True):
         history = []
-        g = make_grounder(scramble=scramble)
+        env = TinyLetterVec(8, "a;b", LETTERS)
+        if scramble:
+            env = ScrambleLabels(env)
+        cfg = small_config()
+        if exploration == "ppo":
+            cfg = small_ppo(cfg)
+        g = Grounder(env, ["a;b"], cfg, seed=0)
         g.run(6000, on_metrics=lambda m, h=history: h.append(m))
         runs.append((history, [s.obs.tobytes() for s in g.S_I], g.log, g.losses))
     strip = [[{k: v for k, v in m.items() if k != "wall_seconds"} for m in r[0]] for r in runs]
@@ -181,6 +198,10 @@ def test_label_blindness_identical_learning():
     assert runs[0][2] == runs[1][2]
     assert runs[0][3] == runs[1][3]
     assert len(strip[0]) >= 5 and "importance_loss" in runs[0][3]
+    if exploration == "ppo":
+        assert len(runs[0][3]) > 8  # PPO's losses are among them
+    # Something must have been discovered for the comparison to mean anything.
+    assert any(e["event"] == "discovered" for e in runs[0][2])
 
 
 def test_grounds_a_then_b_on_tiny_world():
@@ -226,3 +247,24 @@ def test_bad_input_messages():
     env = TinyLetterVec(2, "a;b", LETTERS)
     with pytest.raises(ValueError, match="one vector environment per task"):
         Grounder(env, ["a;b", "b;a"], small_config())
+
+
+def test_config_round_trip_and_errors(tmp_path):
+    from gstlo_cli.learn.config import ConfigError
+
+    cfg = small_ppo(small_config())
+    cfg.representation.dim = None
+    assert LearnerConfig.from_toml(cfg.to_toml()) == cfg
+    assert LearnerConfig.from_json(cfg.to_json()) == cfg
+    path = tmp_path / "c.toml"
+    path.write_text("train_every = 3\n[importance]\nl1_penalty = 0.0\n")
+    loaded = LearnerConfig.load(path)
+    assert loaded.train_every == 3 and loaded.importance.l1_penalty == 0.0
+    with pytest.raises(ConfigError, match="importance.kappa"):
+        LearnerConfig.from_dict({"importance": {"kappa": 2.0}})
+    with pytest.raises(ConfigError, match="'importance.kapa'.*unknown key"):
+        LearnerConfig.from_dict({"importance": {"kapa": 0.5}})
+    with pytest.raises(ConfigError, match="'exploration'"):
+        LearnerConfig.from_dict({"exploration": "greedy"})
+    with pytest.raises(ConfigError, match="'train_every'.*integer"):
+        LearnerConfig.from_dict({"train_every": "5"})
