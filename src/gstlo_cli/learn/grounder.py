@@ -27,6 +27,11 @@ Decisions where the paper is vague are documented on ``LearnerConfig`` fields an
 - A node is *next* to the working node by the rule of ``importance.next_states``; the task FSM
   is used only for its word lengths (a child that completes the task must sit at a depth some
   word has; a node deeper than the longest word gets no children).
+- Candidates (importance >= kappa) are kept per working node and join ``S_I`` only when the
+  node is expanded and they are chosen as its next states, so early spurious candidates never
+  take one of the ``|G| + 2`` FF heads.
+- ``pi_exp`` acts (one batched GRU step) on every environment at every step and its GRU state
+  is reset only at episode starts; only its own steps are trained (``active`` mask).
 - A working node is closed (expanded) only when it is stale (K conditioned trajectories without
   a new next state), has at least ``min_positive_per_node`` conditioned positives, and
   ``next_states`` names at least one child; it is joined to ``vT`` when at least
