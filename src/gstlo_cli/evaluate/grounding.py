@@ -113,9 +113,14 @@ class Session:
     # -- checkpoints -----------------------------------------------------------------------
 
     def save_checkpoint(self) -> None:
+        g = self.grounder
+        # Episodes the learner may still turn into important states: its buffers and the
+        # candidates it holds pending (their provenance must stay judgeable after a resume).
+        pending = [s.episode_id for task in getattr(g, "_pending", []) for s in task]
+        self.recorder.keep_only([*(tr.episode_id for tr in (*g.positive, *g.negative)), *pending])
         state = {
             "format": RUN_FORMAT,
-            "grounder": self.grounder.state_dict(),
+            "grounder": g.state_dict(),
             "recorder": self.recorder.state_dict(),
         }
         atomic_torch_save(self.paths.checkpoint, state)

@@ -98,29 +98,30 @@ class TruthRecorder(Observer):
         where = self.important.get(index)
         return self.position_at(*where) if where is not None else None
 
+    def keep_only(self, episode_ids) -> None:
+        """Forget the episodes the learner no longer stores (important states are kept)."""
+        keep = set(map(int, episode_ids)) | {e for e, _ in self.important.values()}
+        if not self._blocks:
+            return
+        rows = np.concatenate(self._blocks)
+        mask = np.isin(rows[:, 0], np.fromiter(keep, dtype=np.int64, count=len(keep)))
+        self._blocks = [rows[mask]]
+        self._index = None
+
     def state_dict(self) -> dict:
-        """Only what judging important states needs (their provenance and truth)."""
+        """The log (call :meth:`keep_only` first to bound it) and the important states."""
+        import torch
+
+        rows = np.concatenate(self._blocks) if self._blocks else np.zeros((0, 5), np.int64)
         return {
             "symbols": list(self.symbols),
-            "important": {
-                str(i): {
-                    "episode_id": e,
-                    "t": t,
-                    "labels": sorted(self.labels_at(e, t)),
-                    "agent_pos": list(self.position_at(e, t)),
-                }
-                for i, (e, t) in self.important.items()
-            },
+            "log": torch.from_numpy(rows),
+            "important": {str(i): [e, t] for i, (e, t) in self.important.items()},
         }
 
     def load_state_dict(self, state: dict) -> None:
-        """Restore judged important states (episodes themselves are not kept in checkpoints)."""
-        columns = {sym: j for j, sym in enumerate(self.symbols)}
-        for key, item in state.get("important", {}).items():
-            e, t = int(item["episode_id"]), int(item["t"])
-            self.important[int(key)] = (e, t)
-            labels = np.zeros((1, len(self.symbols)), dtype=bool)
-            for sym in item["labels"]:
-                if sym in columns:
-                    labels[0, columns[sym]] = True
-            self._log([e], [t], labels, [item["agent_pos"]])
+        if list(state["symbols"]) != list(self.symbols):
+            raise ValueError("the checkpoint's evaluator record has other symbols")
+        self._blocks = [state["log"].numpy().astype(np.int64)]
+        self._index = None
+        self.important = {int(i): (int(e), int(t)) for i, (e, t) in state["important"].items()}

@@ -1,0 +1,109 @@
+"""``gstlo ground`` as a user runs it: bad input, a tiny real run, its run directory, resume."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from gstlo_cli.cli.app import app
+from gstlo_cli.evaluate.rundir import read_jsonl
+
+runner = CliRunner()
+
+TINY = ["--size", "5", "--letters", "2", "--envs", "4", "--max-steps", "30"]
+
+
+@pytest.fixture
+def fast_config(tmp_path):
+    path = tmp_path / "fast.toml"
+    # Tiny settings of the real learner, so that a run of a few thousand steps takes seconds.
+    path.write_text(
+        'exploration = "random"\nmetrics_every = 500\n'
+        "[representation]\nwarmup_steps = 10\nbatch_size = 32\n"
+        "[importance]\nsteps_per_round = 5\nmax_trajectories = 16\n"
+        "[ff]\nupdates_per_round = 2\nbatch_size = 64\n"
+    )
+    return path
+
+
+def ground(*args):
+    return runner.invoke(app, ["ground", *args])
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--env", "nowhere"], "nowhere"),
+        (["--task", "a;;b"], "unexpected ';'"),
+        (["--task", "a;z", *TINY], "z"),
+        (["--task", "a;b", "--size", "-3"], "size"),
+        (["--task", "missing.txt"], "no such task file"),
+        (["--task", "a;b", "--steps", "0"], "--steps"),
+    ],
+)
+def test_bad_input_exits_2_with_a_message(tmp_path, args, message):
+    result = ground(*args, "--out", str(tmp_path / "run"))
+    assert result.exit_code == 2, result.output
+    assert message in result.output and "Traceback" not in result.output
+
+
+def test_bad_config_and_resume_targets_exit_2(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("train_every = -1\n")
+    result = ground("--task", "a;b", *TINY, "--config", str(bad), "--out", str(tmp_path / "r"))
+    assert result.exit_code == 2 and "train_every" in result.output
+    result = ground("--resume", str(tmp_path / "nothing"))
+    assert result.exit_code == 2 and "no such run directory" in result.output
+
+
+def test_tiny_run_writes_its_run_directory(tmp_path, fast_config, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "run"
+    result = ground(
+        "--task", "a;b", *TINY, "--steps", "2000", "--config", str(fast_config),
+        "--out", str(out), "--json",
+    )  # fmt: skip
+    assert result.exit_code in (0, 1), result.output
+    summary = json.loads(result.stdout)
+    for key in ("accuracy", "naming_accuracy", "env_steps", "wall_seconds", "labeling", "run_dir"):
+        assert key in summary
+    assert summary["env_steps"] >= 2000 or summary["unambiguous"]
+    assert (result.exit_code == 0) == bool(summary["unambiguous"])
+    for name in (
+        "run.json", "config.toml", "metrics.jsonl", "checkpoint.pt", "rebuilt_fsm.json",
+        "rebuilt_fsm.dot", "labeling.pt", "labeling.json", "summary.json", "accuracy.png",
+    ):  # fmt: skip
+        assert (out / name).is_file(), name
+    records = read_jsonl(out / "metrics.jsonl")
+    assert records and all("env_steps" in r and "accuracy" in r for r in records)
+    from gstlo_cli.ground.labeling import LabelingFunction
+
+    LabelingFunction.load(out / "labeling.pt")
+    # the same directory is not overwritten
+    again = ground("--task", "a;b", *TINY, "--steps", "100", "--out", str(out))
+    assert again.exit_code == 2 and "--resume" in again.output
+
+
+def test_resume_ends_where_the_uninterrupted_run_ends(tmp_path, fast_config):
+    common = ["--task", "a;b", *TINY, "--config", str(fast_config), "--checkpoint-every", "800"]
+    whole = ground(*common, "--steps", "2400", "--out", str(tmp_path / "whole"), "--json")
+    assert whole.exit_code in (0, 1), whole.output
+    part = ground(*common, "--steps", "1600", "--out", str(tmp_path / "part"), "--json")
+    assert part.exit_code in (0, 1), part.output
+    resumed = ground("--resume", str(tmp_path / "part"), "--steps", "2400", "--json")
+    assert resumed.exit_code == whole.exit_code, resumed.output
+    a, b = json.loads(whole.stdout), json.loads(resumed.stdout)
+    for key in ("env_steps", "episodes", "accuracy", "naming_accuracy", "important_states"):
+        assert a[key] == b[key], key
+    strip = ("wall_seconds",)
+    ma = [
+        {k: v for k, v in r.items() if k not in strip}
+        for r in read_jsonl(tmp_path / "whole" / "metrics.jsonl")
+    ]
+    mb = [
+        {k: v for k, v in r.items() if k not in strip}
+        for r in read_jsonl(tmp_path / "part" / "metrics.jsonl")
+    ]
+    assert ma[-1] == mb[-1]
