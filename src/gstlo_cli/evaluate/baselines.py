@@ -92,7 +92,8 @@ class BaselineSession:
 
         if job.method not in BASELINE_METHODS:
             raise ValueError(
-                f"BaselineSession: method {job.method!r} is not one of {', '.join(BASELINE_METHODS)}"
+                f"BaselineSession: method {job.method!r} is not one of "
+                f"{', '.join(BASELINE_METHODS)}"
             )
         self.job = job
         self.config = config
@@ -177,7 +178,9 @@ class BaselineSession:
         if full:
             describe = getattr(self.evaluator_env.unwrapped, "describe", None)
             for x, row in judged["table"].items():
-                where = [tuple(int(v) for v in positions[i]) for i, p in enumerate(predicted) if p == x]
+                where = [
+                    tuple(int(v) for v in positions[i]) for i, p in enumerate(predicted) if p == x
+                ]
                 row["where"] = [describe(p) if describe else str(p) for p in where[:5]]
             result["labeling"] = judged["table"]
         return result
