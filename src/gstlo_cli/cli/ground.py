@@ -57,6 +57,9 @@ def ground_command(
     noise: Annotated[float | None, typer.Option(help="Observation noise (pixel std).")] = None,
     max_steps: Annotated[int | None, typer.Option(help="Episode time limit.")] = None,
     envs: Annotated[int, typer.Option(help="Parallel episodes per task.")] = 16,
+    threads: Annotated[
+        int, typer.Option(help="Torch CPU threads (1 is fastest for these small networks).")
+    ] = 1,
     checkpoint_every: Annotated[
         int, typer.Option(help="Environment steps between checkpoints.")
     ] = 50_000,
@@ -75,6 +78,11 @@ def ground_command(
     from gstlo_cli.tl import FormulaSyntaxError, symbols_of
     from gstlo_cli.tl.tasks import TaskFileError, read_task_argument
 
+    if threads < 1:
+        fail("--threads must be at least 1")
+    import torch
+
+    torch.set_num_threads(threads)
     try:
         if resume is not None:
             from gstlo_cli.evaluate.grounding import resume_run
