@@ -550,9 +550,12 @@ class Baseline2:
             return float(self._bce(trajectories))
 
     def _bce(self, trajectories: Sequence[Trajectory]) -> torch.Tensor:
-        p = self.completion(trajectories).clamp(CLIP, 1.0 - CLIP)
+        """Binary cross-entropy of the fuzzy acceptance against the success bits. ``log(p +
+        eps)`` rather than a clamped ``p``: a clamp has no gradient where the fuzzy automaton
+        gives a success almost no chance, which is exactly where training must move it."""
+        p = self.completion(trajectories)
         y = torch.as_tensor([float(tr.success) for tr in trajectories], device=self.device)
-        return nn.functional.binary_cross_entropy(p, y)
+        return -(y * torch.log(p + CLIP) + (1.0 - y) * torch.log(1.0 - p + CLIP)).mean()
 
     def _minibatch(self) -> list[Trajectory]:
         cfg = self.config

@@ -1,0 +1,197 @@
+"""``gstlo experiment``: aggregation of hand-made metric files, the grid's skip/resume/failure
+handling, the CLI, and (slow) the process pool and the Ray path."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from gstlo_cli.cli.app import app
+from gstlo_cli.evaluate import experiment as ex
+
+TINY = ex.Panel("tiny", "letter", {"size": 5, "letters": 2})
+TINY_GSTLO = {
+    "representation.embed_dim": 32,
+    "representation.warmup_steps": 10,
+    "importance.steps_per_round": 5,
+    "ff.embed_dim": 32,
+    "ff.updates_per_round": 2,
+    "ppo.embed_dim": 32,
+    "ppo.hidden_size": 8,
+    "ppo.steps_per_update": 128,
+    "ppo.minibatch_size": 64,
+}
+
+
+def _write(path: Path, records: list[dict]) -> None:
+    path.mkdir(parents=True, exist_ok=True)
+    (path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+
+
+def _exp(**over) -> ex.Experiment:
+    base = dict(panels=[TINY], methods=["gstlo"], tasks=1, seeds=2, steps=400, num_envs=4)
+    base.update(checkpoint_every=200, subgoals=2, points=5, overrides={"gstlo": TINY_GSTLO})
+    base.update(over)
+    return ex.Experiment(**base)
+
+
+def test_aggregation_of_hand_made_metric_files(tmp_path):
+    exp = _exp(methods=["gstlo", "naive-ppo"], steps=100, budgets=[50, 100])
+    g = tmp_path / "tiny" / "gstlo"
+    # Two runs: a straight line to 1.0 at step 100, and one that stops early at 0.5.
+    _write(
+        g / "task0-seed0",
+        [
+            {"env_steps": s, "accuracy": s / 100, "naming_accuracy": 0.0, "success_rate": 0.5}
+            for s in (50, 100)
+        ],
+    )
+    _write(
+        g / "task0-seed1",
+        [{"env_steps": 50, "accuracy": 0.5, "naming_accuracy": 1.0, "success_rate": 0.0}],
+    )
+    _write(
+        tmp_path / "tiny" / "naive-ppo" / "task0-seed0",
+        [{"env_steps": 100, "accuracy": None, "naming_accuracy": None, "success_rate": 0.2}],
+    )
+    report = ex.write_report(exp, tmp_path)
+    agg = report["aggregate"]
+    assert agg["grid"] == [0, 25, 50, 75, 100]
+    acc = agg["panels"]["tiny"]["gstlo"]["accuracy"]
+    # run 0: 0, .25, .5, .75, 1; run 1: 0, .25, .5, .5, .5 (held after its last record)
+    np.testing.assert_allclose(acc["mean"], [0, 0.25, 0.5, 0.625, 0.75])
+    np.testing.assert_allclose(acc["std"], [0, 0, 0, 0.125, 0.25])
+    np.testing.assert_allclose(acc["max"], [0, 0.25, 0.5, 0.75, 1.0])
+    naive = agg["panels"]["tiny"]["naive-ppo"]
+    assert naive["accuracy"] is None and naive["success_rate"]["n"] == 1
+    np.testing.assert_allclose(naive["success_rate"]["mean"], [0, 0.05, 0.1, 0.15, 0.2])
+    rows = (tmp_path / "results.csv").read_text().splitlines()
+    assert rows[0].startswith("panel,method,metric,env_steps,mean,std")
+    assert "tiny,gstlo,accuracy,75,0.6250,0.1250,0.5000,0.7500,2" in rows
+    table = (tmp_path / "results.md").read_text()
+    assert "| tiny | gstlo | 2 | 0.50 ± 0.00 | 0.75 ± 0.25 |" in table
+    assert "| tiny | naive-ppo | 1 | - | - |" in table
+    for metric in ex.METRICS:
+        assert (tmp_path / f"{metric}.png").read_bytes()[:4] == b"\x89PNG"
+    summary = json.loads((tmp_path / "results.json").read_text())
+    assert summary["table"]["tiny"]["gstlo"]["accuracy"]["100"]["mean"] == pytest.approx(0.75)
+
+
+def test_a_rerun_skips_finished_runs_and_resumes_cut_off_ones(tmp_path):
+    from gstlo_cli.evaluate.grounding import GroundJob
+    from gstlo_cli.evaluate.methods import start_method_run
+    from gstlo_cli.evaluate.rundir import read_jsonl
+
+    exp = _exp()
+    cells = ex.plan(exp, tmp_path)
+    assert [c.seed for c in cells] == [0, 1] and cells[0].task == cells[1].task
+    first = ex.run_grid(cells[:1])
+    assert first[0]["status"] == "finished" and first[0]["env_steps"] == 400
+    # Cut the second run off after its first checkpoint, as a killed experiment leaves it.
+    c = cells[1]
+    job = GroundJob(
+        env=c.env,
+        env_options=c.env_options,
+        tasks=[c.task],
+        seed=c.seed,
+        steps=c.steps,
+        num_envs=c.num_envs,
+        checkpoint_every=c.checkpoint_every,
+        method=c.method,
+    )
+    session = start_method_run(job, ex.cell_config(c), Path(c.root))
+    session.grounder.run(200)
+    session.grounder.restart_episodes()
+    session.save_checkpoint()
+    session.close()
+    assert ex.cell_state(c) == "partial"
+    seen = []
+    results = ex.run_grid(cells, on_result=lambda r, counts: seen.append(counts))
+    assert [r["status"] for r in results] == ["skipped", "resumed"]
+    assert results[1]["env_steps"] == 400
+    assert seen[-1] == {"done": 2, "running": 0, "failed": 0, "total": 2}
+    steps = [r["env_steps"] for r in read_jsonl(Path(c.root) / "metrics.jsonl")]
+    assert steps == sorted(steps) and steps[-1] == 400
+    assert all(ex.cell_state(x) == "done" for x in cells)
+
+
+def test_a_failed_run_is_reported_and_the_others_go_on(tmp_path):
+    exp = _exp(
+        methods=["gstlo", "baseline2"],
+        seeds=1,
+        steps=200,
+        overrides={
+            "gstlo": {"no_such_field": 1},
+            "baseline2": {"embed_dim": 16, "ppo.embed_dim": 16, "ppo.steps_per_update": 64},
+        },
+    )
+    results = ex.run_grid(ex.plan(exp, tmp_path))
+    by = {r["cell"]: r for r in results}
+    bad = by["tiny/gstlo/task0-seed0"]
+    assert bad["status"] == "failed" and "no_such_field" in bad["error"]
+    good = by["tiny/baseline2/task0-seed0"]
+    assert good["status"] == "finished" and good["accuracy"] is not None
+
+
+def test_cli_runs_a_tiny_grid_and_refuses_another_experiment_in_the_same_folder(tmp_path):
+    args = [
+        "experiment",
+        "--env",
+        "letter",
+        "--size",
+        "5",
+        "--letters",
+        "2",
+        "--methods",
+        "naive-ppo",
+        "--tasks",
+        "1",
+        "--seeds",
+        "1",
+        "--steps",
+        "128",
+        "--envs",
+        "4",
+        "--subgoals",
+        "2",
+        "--out",
+        str(tmp_path),
+        "--json",
+    ]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    data = json.loads(result.stdout)
+    assert data["runs"][0]["status"] == "finished"
+    assert (tmp_path / "success_rate.png").exists()
+    again = CliRunner().invoke(app, args)
+    assert again.exit_code == 0 and json.loads(again.stdout)["runs"][0]["status"] == "skipped"
+    other = CliRunner().invoke(app, [a if a != "128" else "256" for a in args])
+    assert other.exit_code == 2 and "another experiment" in other.output
+    bad = CliRunner().invoke(app, ["experiment", "--out", str(tmp_path / "x"), "--methods", "nope"])
+    assert bad.exit_code == 2 and "unknown method" in bad.output
+
+
+@pytest.mark.slow
+def test_process_pool_and_ray_run_the_same_grid(tmp_path):
+    pytest.importorskip("ray")
+    exp = _exp(
+        methods=["baseline2"],
+        seeds=2,
+        steps=200,
+        overrides={"baseline2": {"embed_dim": 16, "ppo.embed_dim": 16, "ppo.steps_per_update": 64}},
+    )
+    pool = ex.run_grid(ex.plan(exp, tmp_path / "pool"), workers=2)
+    assert sorted(r["status"] for r in pool) == ["finished", "finished"]
+    ray_results = ex.run_grid(ex.plan(exp, tmp_path / "ray"), workers=2, ray_address="local")
+    assert sorted(r["status"] for r in ray_results) == ["finished", "finished"]
+    for a, b in zip(
+        sorted(pool, key=lambda r: r["cell"]),
+        sorted(ray_results, key=lambda r: r["cell"]),
+        strict=True,
+    ):
+        assert a["env_steps"] == b["env_steps"] == 200
+        assert a["success_rate"] == b["success_rate"]  # same seeds, same episodes
