@@ -272,7 +272,7 @@ class Session:
     # -- writing results ---------------------------------------------------------------------
 
     def write_outputs(self, summary: dict[str, Any]) -> None:
-        from gstlo_cli.tl.formats import to_dot, to_json_data
+        from gstlo_cli.tl.formats import to_json_data
 
         g = self.grounder
         atomic_write_json(
@@ -282,12 +282,7 @@ class Session:
                 for t, r in zip(self.job.tasks, g.rebuilt, strict=True)
             ],
         )
-        atomic_write_text(
-            self.paths.rebuilt_dot,
-            "".join(
-                to_dot(r.graph, name=f"rebuilt{k}", label="state") for k, r in enumerate(g.rebuilt)
-            ),
-        )
+        atomic_write_text(self.paths.rebuilt_dot, "".join(r.to_dot() for r in g.rebuilt))
         best = {int(k): v for k, v in summary.get("best_labeling", {}).items()}
         named = {
             int(s["state"]): sym for sym, s in summary["labeling"].items() if s["state"] is not None
