@@ -562,7 +562,8 @@ class Solver:
 
     def unseen_tasks(self, n: int, subgoals: int, seed: int = 0) -> list[Any]:
         """``n`` random satisfiable tasks over the grounded symbols, none of them a training
-        task: not the same formula text, nor the same language (``a|b`` is ``b|a``)."""
+        task and no two the same: different formula text and different language (``a|b`` is
+        ``b|a``), drawn by ``sample_tasks`` from ``seed``."""
         from gstlo_cli.tl import compile_fsm, language
         from gstlo_cli.tl.sampler import sample_tasks
 
@@ -575,16 +576,20 @@ class Solver:
             raise SolveError("subgoals must be at least 1")
         training = self._training_formulas()
         seen_languages = {frozenset(language(compile_fsm(t))) for t in training}
-        extra = n + 10 * max(1, len(training))
+        extra = 2 * n + 10 * max(1, len(training))
         tasks = []
         for want in (n + extra, n):
             try:
                 drawn = sample_tasks(symbols, want, subgoals, seed, exclude=training)
             except ValueError:
                 continue
-            tasks = [t for t in drawn if frozenset(language(compile_fsm(t))) not in seen_languages][
-                :n
-            ]
+            tasks, languages = [], set(seen_languages)
+            for t in drawn:
+                lang = frozenset(language(compile_fsm(t)))
+                if lang not in languages:
+                    languages.add(lang)
+                    tasks.append(t)
+            tasks = tasks[:n]
             if len(tasks) == n:
                 return tasks
         raise SolveError(
