@@ -87,7 +87,7 @@ def _tiny(task: str = "a;b", **over):
     cfg = Baseline2Config(
         embed_dim=32,
         batch_trajectories=16,
-        updates_per_retrain=5,
+        updates_per_retrain=30,
         metrics_every=400,
         ppo=PPOConfig(steps_per_update=256, minibatch_size=64, embed_dim=32, hidden_size=8),
         **over,
@@ -107,9 +107,24 @@ def test_baseline2_learns_on_a_tiny_letter_world():
     trajectories = list(learner.buffer)
     assert any(tr.success for tr in trajectories) and not all(tr.success for tr in trajectories)
     untrained = Baseline2([env], ["a;b"], cfg, seed=0)
-    assert learner.loss_on(trajectories) < 0.8 * untrained.loss_on(trajectories)
+    before, after = untrained.loss_on(trajectories), learner.loss_on(trajectories)
+    assert after < 0.8 * before, (before, after)
     labels = learner.predict(env.single_env.enumerate_states()[0])
     assert set(labels) <= {"a", "b", None}
+
+
+def test_baseline2_grounds_the_symbol_of_a_one_symbol_task():
+    from gstlo_cli.envs import make_vector
+    from gstlo_cli.evaluate.baselines import judge_labeling
+
+    torch.set_num_threads(1)
+    env = make_vector("letter", 8, "a", size=5, letters=2)
+    cfg = Baseline2Config(exploration="random", embed_dim=32)
+    learner = Baseline2([env], ["a"], cfg, seed=0)
+    learner.run(3000)
+    obs, truth, _ = env.single_env.enumerate_states()
+    judged = judge_labeling(learner.symbols, learner.predict(obs), truth)
+    assert judged["naming_accuracy"] == 1.0, judged["table"]
 
 
 def test_checkpoint_is_tensor_only_and_restores_the_learner():

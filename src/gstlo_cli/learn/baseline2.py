@@ -77,14 +77,21 @@ class Baseline2Config:
     """Symbol probabilities: "softmax" over symbols + none, or "sigmoid" per symbol."""
     retrain_every: int = 20
     """K: new trajectories between retrainings (Section V-A, Appendix E: K = 20)."""
-    updates_per_retrain: int = 10
-    """Adam steps per retraining."""
+    updates_per_retrain: int = 50
+    """Adam steps per retraining (the paper does not say; 50 fits a tiny map's buffer in a few
+    retrainings)."""
     batch_trajectories: int = 32
     """Trajectories per gradient step."""
     balance: bool = True
     """Draw successful and failed trajectories equally per step (see module docstring)."""
     lr: float = 1e-3
     """Adam learning rate of the classifier."""
+    prior_logit: float = 3.0
+    """Initial output bias towards "no symbol" (softmax: + on the none logit; sigmoid: - on
+    every logit): symbol probabilities start near 0.05 instead of 1 / (S + 1). Without it the
+    fuzzy automaton has an easy degenerate fit: symbols probable in *every* state, so that the
+    first state "already holds" each subgoal and no run is ever armed (the paper's semantics
+    require g not in s_1), which makes every trajectory look failed; 0 turns the prior off."""
     embed_dim: int = 512
     """CNN embedding size (Appendix E: 512)."""
     arch: Arch = "auto"
@@ -250,12 +257,18 @@ class SymbolClassifier(nn.Module):
         kind: Classifier = "softmax",
         embed_dim: int = 512,
         arch: Arch = "auto",
+        prior_logit: float = 3.0,
     ) -> None:
         super().__init__()
         self.kind = kind
         self.n_symbols = n_symbols
         self.encoder = ImageEncoder(obs_shape, embed_dim=embed_dim, arch=arch)
         self.out = nn.Linear(embed_dim, n_symbols + (1 if kind == "softmax" else 0))
+        with torch.no_grad():  # the prior "a state holds no symbol" (see Baseline2Config)
+            if kind == "softmax":
+                self.out.bias[n_symbols] += prior_logit
+            else:
+                self.out.bias -= prior_logit
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         logits = self.out(self.encoder(obs))
@@ -337,7 +350,12 @@ class Baseline2:
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.seed)
             self.classifier = SymbolClassifier(
-                self.obs_shape, len(self.symbols), cfg.classifier, cfg.embed_dim, cfg.arch
+                self.obs_shape,
+                len(self.symbols),
+                cfg.classifier,
+                cfg.embed_dim,
+                cfg.arch,
+                cfg.prior_logit,
             ).to(self.device)
         self.optimizer = torch.optim.Adam(self.classifier.parameters(), lr=cfg.lr)
         self.explorers: list[Any] = []
@@ -545,8 +563,13 @@ class Baseline2:
         return out
 
     def loss_on(self, trajectories: Sequence[Trajectory]) -> float:
-        """Mean binary cross-entropy of ``trajectories`` (no gradient step)."""
+        """Binary cross-entropy of ``trajectories`` (no gradient step): with ``balance``, the
+        mean of the successful ones' and the failed ones' mean losses, as training weighs them."""
+        pos = [tr for tr in trajectories if tr.success]
+        neg = [tr for tr in trajectories if not tr.success]
         with torch.no_grad():
+            if self.config.balance and pos and neg:
+                return 0.5 * (float(self._bce(pos)) + float(self._bce(neg)))
             return float(self._bce(trajectories))
 
     def _bce(self, trajectories: Sequence[Trajectory]) -> torch.Tensor:
