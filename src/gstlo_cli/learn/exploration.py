@@ -41,6 +41,7 @@ import torch
 from torch import nn
 
 from gstlo_cli.learn.networks import Arch, ImageEncoder
+from gstlo_cli.learn.representation import unique_rows
 
 
 @dataclass
@@ -144,6 +145,13 @@ class RecurrentPolicy(nn.Module):
         """
         length, m = obs.shape[:2]
         x = self.encoder(obs.reshape(length * m, *obs.shape[2:])).view(length, m, -1)
+        return self.unroll_embedded(x, hidden, episode_start)
+
+    def unroll_embedded(
+        self, x: torch.Tensor, hidden: torch.Tensor, episode_start: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``unroll`` from CNN embeddings [L, M, embed_dim] already computed."""
+        length = x.shape[0]
         keep = 1.0 - episode_start.float()
         h = hidden * keep[0][:, None]
         if not bool(episode_start[1:].any()):
@@ -455,14 +463,29 @@ class RecurrentPPO:
         tt = start_idx[None, :] + np.minimum(steps, length[None, :] - 1)
         return tt, np.broadcast_to(env_idx, tt.shape), valid
 
+    @staticmethod
+    def _obs_ids(ro: Rollout) -> tuple[np.ndarray, np.ndarray]:
+        """Distinct observations of the rollout, uint8 [U, H, W, C], and the id of each row's
+        observation [T, B] (exact duplicates share one id)."""
+        flat = ro.obs.reshape(-1, *ro.obs.shape[2:])
+        first, inverse = unique_rows(flat)
+        return flat[first], inverse.reshape(ro.obs.shape[:2])
+
     def _unroll(
-        self, ro: Rollout, tt: np.ndarray, bb: np.ndarray
+        self, ro: Rollout, tt: np.ndarray, bb: np.ndarray, obs_ids: tuple | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Re-run chunks [L, M] of the rollout. The CNN runs once per distinct observation of
+        the chunks (padding rows repeat a chunk's last row, and agents revisit states): the
+        same values and, through the gather's backward, the same gradients as running it on
+        every row, for a fraction of the work."""
         dev = self.device
-        obs = torch.as_tensor(ro.obs[tt, bb], device=dev)
+        uniq, ids = obs_ids if obs_ids is not None else self._obs_ids(ro)
+        used, inv = np.unique(ids[tt, bb], return_inverse=True)
+        x = self.policy.encoder(torch.as_tensor(uniq[used], device=dev))
+        x = x[torch.as_tensor(inv.reshape(tt.shape), device=dev)]
         h0 = torch.as_tensor(ro.hidden_in[tt[0], bb[0]], device=dev)
         starts = torch.as_tensor(ro.episode_starts[tt, bb], device=dev)
-        return self.policy.unroll(obs, h0, starts)
+        return self.policy.unroll_embedded(x, h0, starts)
 
     @torch.no_grad()
     def evaluate_store(self, active_only: bool = True) -> tuple[np.ndarray, np.ndarray]:
@@ -498,6 +521,7 @@ class RecurrentPPO:
         )
         # The last row only supplies the bootstrap value.
         env_idx, start_idx, length = self._chunks(ro.active[:-1], ro.episode_starts[:-1])
+        obs_ids = self._obs_ids(ro)
 
         dev = self.device
         stats: dict[str, list[float]] = {
@@ -511,7 +535,7 @@ class RecurrentPPO:
                 sel = order[groups == g]
                 tt, bb, valid = self._chunk_index(env_idx[sel], start_idx[sel], length[sel])
                 mask = torch.as_tensor(valid, device=dev)
-                logits, values = self._unroll(ro, tt, bb)
+                logits, values = self._unroll(ro, tt, bb, obs_ids)
                 log_probs = torch.log_softmax(logits, dim=-1)
                 actions = torch.as_tensor(ro.actions[tt, bb], device=dev)
                 new_lp = log_probs.gather(-1, actions[..., None])[..., 0][mask]
