@@ -207,3 +207,55 @@ class RebuiltFSM:
 
     def dumps(self) -> str:
         return json.dumps(self.to_json(), sort_keys=True)
+
+
+def rebuilt_from_known(
+    task_fsm: nx.DiGraph,
+    known: dict[str, int],
+    rounds_without_discovery: int,
+    rng: np.random.Generator,
+) -> RebuiltFSM:
+    """A rebuilt FSM started from symbols already grounded (for transfer, issue 6).
+
+    The task FSM is unfolded into a tree from ``v0`` for as long as every symbol that may come
+    next is in ``known`` (symbol -> important-state index): such nodes are fully discovered and
+    get their children; a node whose prefix is a whole word is joined to ``vT``. A node after
+    which some unknown symbol may come stays in the frontier (its children are discovered by
+    exploration, as in a run from scratch). The working node is drawn from the frontier.
+    """
+    from gstlo_cli.tl.fsm import language
+
+    words = language(task_fsm, satisfiable_only=True)
+    following: dict[tuple[str, ...], set] = {}
+    for word in words:
+        for i in range(len(word) + 1):
+            following.setdefault(word[:i], set()).add(word[i] if i < len(word) else None)
+    out = RebuiltFSM(rounds_without_discovery)
+    out.frontier = []
+    stack = [(V0, ())]
+    while stack:
+        node, prefix = stack.pop()
+        nxt = following.get(prefix, set())
+        symbols = sorted(s for s in nxt if s is not None)
+        if None in nxt and node != V0:
+            out.graph.add_edge(node, VT)
+        if not symbols:
+            continue
+        if all(s in known for s in symbols):
+            children = []
+            for s in symbols:
+                name = f"n{out._next_id}"
+                out._next_id += 1
+                out.graph.add_node(name, state=int(known[s]))
+                out.graph.add_edge(node, name)
+                children.append(name)
+                stack.append((name, (*prefix, s)))
+            out.discovered[node] = [known[s] for s in symbols]
+            for name in children:
+                out.discovered.setdefault(name, [])
+        else:
+            out.frontier.append(node)
+            out.discovered.setdefault(node, [])
+    out.frontier.sort(key=lambda n: (n != V0, int(n[1:]) if n != V0 else 0))
+    out._choose_working(rng)
+    return out
