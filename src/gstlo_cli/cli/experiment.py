@@ -45,7 +45,10 @@ def experiment_command(
     letters: Annotated[int | None, typer.Option(help="Letters on the map (no preset).")] = None,
     envs: Annotated[int | None, typer.Option(help="Parallel episodes per run.")] = None,
     task_seed: Annotated[int, typer.Option(help="Seed of the random tasks.")] = 0,
-    workers: Annotated[int, typer.Option(help="Runs at a time (one core each).")] = 1,
+    workers: Annotated[
+        int | None,
+        typer.Option(help="Runs at a time, one core each (default 1; with --quick: 2)."),
+    ] = None,
     ray: Annotated[
         str | None,
         typer.Option("--ray", help="Ray cluster address ('local' starts a local Ray instance)."),
@@ -58,7 +61,8 @@ def experiment_command(
         ),
     ] = None,
     quick: Annotated[
-        bool, typer.Option(help="Small maps, 2 tasks x 2 seeds, 30k steps (about 20 min).")
+        bool,
+        typer.Option(help="Small maps, 2 tasks x 2 seeds, 20k steps (about 20 min on 2 cores)."),
     ] = False,
     aggregate_only: Annotated[
         bool, typer.Option(help="Only aggregate the runs already under --out.")
@@ -87,6 +91,8 @@ def experiment_command(
         cells = ex.plan(exp, out)
     except (ValueError, EnvOptionError) as exc:
         fail(str(exc))
+    if workers is None:
+        workers = 2 if quick else 1
     if workers < 1:
         fail("--workers must be at least 1")
     previous = ex.load_experiment(out)

@@ -155,7 +155,7 @@ QUICK = {
     },
     "tasks": 2,
     "seeds": 2,
-    "steps": 30_000,
+    "steps": 20_000,
     "num_envs": 8,
     "checkpoint_every": 10_000,
 }
