@@ -111,7 +111,7 @@ def experiment_command(
     if as_json:
         print_json({"out": str(out), "runs": results, "results": report["summary"]})
     else:
-        console.print(report["markdown"], markup=False)
+        console.print(report["markdown"], markup=False, soft_wrap=True)
         console.print(
             f"tables and plots in {out}: results.csv, results.md, results.json, "
             + ", ".join(f"{m}.png" for m in ex.METRICS),
