@@ -41,7 +41,7 @@ import torch
 from torch import nn
 
 from gstlo_cli.learn.networks import Arch, ImageEncoder
-from gstlo_cli.learn.representation import unique_rows
+from gstlo_cli.learn.representation import ObsCache, unique_rows
 
 
 @dataclass
@@ -92,6 +92,67 @@ def _layer_init(layer: nn.Linear, std: float) -> nn.Linear:
     return layer
 
 
+class _GRUSequence(torch.autograd.Function):
+    """The recurrence of ``nn.GRU`` (one layer, PyTorch's gate order r, z, n) over [L, M] from
+    precomputed input projections, with a hand-written backward pass.
+
+    The same function as ``nn.GRU``: ``r, z = sigmoid(gi_rz + gh_rz)``,
+    ``n = tanh(gi_n + r * gh_n)``, ``h' = (1 - z) n + z h`` with ``gh = h W_hh^T + b_hh``.
+    A speed-up only: on a CPU, autograd through ``nn.GRU`` records a dozen small operations
+    per time step; here the backward pass is five per step, the gates' derivative factors and
+    the weight gradients being computed for the whole sequence at once.
+    """
+
+    @staticmethod
+    def forward(ctx, gi, h0, w_hh, b_hh):  # noqa: ANN001, ANN205
+        hs = h0.shape[1]
+        # r and z: b_hh and gi enter one addmm per step; n needs W_hn h + b_hn on its own.
+        gi_rz = (gi[..., : 2 * hs] + b_hh[: 2 * hs]).unbind(0)
+        gi_n = gi[..., 2 * hs :].unbind(0)
+        w_rz = w_hh[: 2 * hs].t()
+        w_n = w_hh[2 * hs :].t()
+        b_n = b_hh[2 * hs :]
+        h = h0
+        outs, rzs, ns, ghns = [], [], [], []
+        for t in range(len(gi_rz)):
+            rz = torch.sigmoid(torch.addmm(gi_rz[t], h, w_rz))
+            gh_n = torch.addmm(b_n, h, w_n)
+            n = torch.tanh(torch.addcmul(gi_n[t], rz[:, :hs], gh_n))
+            h = torch.lerp(n, h, rz[:, hs:])
+            outs.append(h)
+            rzs.append(rz)
+            ns.append(n)
+            ghns.append(gh_n)
+        out = torch.stack(outs)
+        ctx.save_for_backward(h0, w_hh, out, torch.stack(rzs), torch.stack(ns), torch.stack(ghns))
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out):  # noqa: ANN001, ANN205
+        h0, w_hh, out, rz, n, gh_n = ctx.saved_tensors
+        length, m, hs = out.shape
+        h_prev = torch.cat([h0[None], out[:-1]])
+        r, z = rz[..., :hs], rz[..., hs:]
+        a = (1 - z) * (1 - n * n)  # d pre_n / d h
+        # d gi / d h for the gates r, z, n, and d gh / d h (gh_n enters through r * gh_n).
+        k = torch.cat([a * gh_n * r * (1 - r), (h_prev - n) * z * (1 - z), a], dim=2)
+        k_hh = torch.cat([k[..., : 2 * hs], a * r], dim=2)
+        k_hh_t, z_t, g = k_hh.unbind(0), z.unbind(0), grad_out.unbind(0)
+        d_h: list = [None] * length  # total gradient reaching h_t
+        d_gh: list = [None] * length
+        dh = torch.zeros_like(h0)
+        for t in range(length - 1, -1, -1):
+            dh = dh + g[t]
+            d_h[t] = dh
+            d_gh[t] = torch.cat([dh, dh, dh], dim=1) * k_hh_t[t]
+            dh = torch.addmm(dh * z_t[t], d_gh[t], w_hh)
+        d_all = torch.stack(d_h)
+        d_gi = torch.cat([d_all, d_all, d_all], dim=2) * k
+        d_gh_all = torch.stack(d_gh).view(length * m, 3 * hs)
+        d_w = d_gh_all.t() @ h_prev.reshape(length * m, hs)
+        return d_gi, dh, d_w, d_gh_all.sum(0)
+
+
 class RecurrentPolicy(nn.Module):
     """CNN -> GRU -> actor logits and critic value (Appendix E)."""
 
@@ -129,7 +190,12 @@ class RecurrentPolicy(nn.Module):
 
         The incoming hidden state is zeroed where ``episode_start`` (CleanRL's ``1 - done``).
         """
-        x = self.encoder(obs)
+        return self.step_embedded(self.encoder(obs), hidden, episode_start)
+
+    def step_embedded(
+        self, x: torch.Tensor, hidden: torch.Tensor, episode_start: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``step`` from CNN embeddings [B, embed_dim] already computed."""
         h_in = hidden * (1.0 - episode_start.float())[:, None]
         h = self.gru(x[None], h_in[None])[0][0]
         logits, value = self._heads(h, x)
@@ -148,18 +214,32 @@ class RecurrentPolicy(nn.Module):
         return self.unroll_embedded(x, hidden, episode_start)
 
     def unroll_embedded(
-        self, x: torch.Tensor, hidden: torch.Tensor, episode_start: torch.Tensor
+        self,
+        x: torch.Tensor,
+        hidden: torch.Tensor,
+        episode_start: torch.Tensor,
+        index: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """``unroll`` from CNN embeddings [L, M, embed_dim] already computed."""
-        length = x.shape[0]
+        """``unroll`` from CNN embeddings already computed: [L, M, embed_dim], or, with
+        ``index`` (long [L, M]), the rows [U, embed_dim] that ``index`` picks (each distinct
+        observation once; the GRU's input projection is then also computed once per row)."""
+        length, m = episode_start.shape
         keep = 1.0 - episode_start.float()
         h = hidden * keep[0][:, None]
+        gru = self.gru
         if not bool(episode_start[1:].any()):
-            out = self.gru(x, h[None])[0]
+            gi = nn.functional.linear(x, gru.weight_ih_l0, gru.bias_ih_l0)
+            if index is not None:
+                gi = gi[index]
+            out = _GRUSequence.apply(gi, h, gru.weight_hh_l0, gru.bias_hh_l0)
+            if index is not None and self.heads_see_embedding:
+                x = x[index]
         else:
-            steps = [self.gru(x[:1], h[None])[0][0]]
+            if index is not None:
+                x = x[index]
+            steps = [gru(x[:1], h[None])[0][0]]
             for t in range(1, length):
-                steps.append(self.gru(x[t : t + 1], (steps[-1] * keep[t][:, None])[None])[0][0])
+                steps.append(gru(x[t : t + 1], (steps[-1] * keep[t][:, None])[None])[0][0])
             out = torch.stack(steps)
         return self._heads(out, x)
 
@@ -284,10 +364,12 @@ class RecurrentPPO:
                 torch.manual_seed(int(seed))
                 self.policy = self._build_policy()
         self.optimizer = torch.optim.Adam(
-            self.policy.parameters(), lr=config.lr, eps=config.adam_eps
+            self.policy.parameters(), lr=config.lr, eps=config.adam_eps, foreach=True
         )
         self.store = RolloutStore()
         self.n_updates = 0
+        # CNN embeddings of the observations acted on since the policy last changed.
+        self._enc_cache = ObsCache()
 
     def _build_policy(self) -> RecurrentPolicy:
         cfg = self.config
@@ -339,10 +421,13 @@ class RecurrentPPO:
                 f"[{b}, {self.config.hidden_size}], got {start.shape} and {tuple(hidden.shape)}"
             )
         hidden = hidden.to(self.device)
-        logits, value, new_hidden = self.policy.step(
-            torch.as_tensor(obs, device=self.device),
-            hidden,
-            torch.as_tensor(start, device=self.device),
+        dev = self.device
+        # The CNN runs only on observations not seen since the last update (same values).
+        x = self._enc_cache.lookup(
+            obs, lambda o: self.policy.encoder(torch.as_tensor(o, device=dev)).cpu().numpy()
+        )
+        logits, value, new_hidden = self.policy.step_embedded(
+            torch.from_numpy(x).to(dev), hidden, torch.as_tensor(start, device=dev)
         )
         log_probs = torch.log_softmax(logits, dim=-1)
         if deterministic:
@@ -422,6 +507,7 @@ class RecurrentPPO:
     def clear(self) -> None:
         """Drop the stored rollout (e.g. when the environments are reset out of turn)."""
         self.store.clear()
+        self._enc_cache.clear()
 
     # -- training ----------------------------------------------------------------------------
 
@@ -472,20 +558,29 @@ class RecurrentPPO:
         return flat[first], inverse.reshape(ro.obs.shape[:2])
 
     def _unroll(
-        self, ro: Rollout, tt: np.ndarray, bb: np.ndarray, obs_ids: tuple | None = None
+        self,
+        ro: Rollout,
+        tt: np.ndarray,
+        bb: np.ndarray,
+        obs_ids: tuple | None = None,
+        valid: np.ndarray | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Re-run chunks [L, M] of the rollout. The CNN runs once per distinct observation of
         the chunks (padding rows repeat a chunk's last row, and agents revisit states): the
         same values and, through the gather's backward, the same gradients as running it on
-        every row, for a fraction of the work."""
+        every row, for a fraction of the work. ``valid``: the chunks' real rows; padding rows
+        get no episode start, so a padded chunk still runs through the fused recurrence (its
+        real rows, which come first, are unaffected)."""
         dev = self.device
         uniq, ids = obs_ids if obs_ids is not None else self._obs_ids(ro)
         used, inv = np.unique(ids[tt, bb], return_inverse=True)
         x = self.policy.encoder(torch.as_tensor(uniq[used], device=dev))
-        x = x[torch.as_tensor(inv.reshape(tt.shape), device=dev)]
+        index = torch.as_tensor(inv.reshape(tt.shape), device=dev)
         h0 = torch.as_tensor(ro.hidden_in[tt[0], bb[0]], device=dev)
-        starts = torch.as_tensor(ro.episode_starts[tt, bb], device=dev)
-        return self.policy.unroll_embedded(x, h0, starts)
+        starts = ro.episode_starts[tt, bb]
+        if valid is not None:
+            starts = starts & valid
+        return self.policy.unroll_embedded(x, h0, torch.as_tensor(starts, device=dev), index)
 
     @torch.no_grad()
     def evaluate_store(self, active_only: bool = True) -> tuple[np.ndarray, np.ndarray]:
@@ -498,7 +593,7 @@ class RecurrentPPO:
         ro = self.store.stacked()
         mask = ro.active if active_only else np.ones_like(ro.active)
         tt, bb, valid = self._chunk_index(*self._chunks(mask, ro.episode_starts))
-        logits, values = self._unroll(ro, tt, bb)
+        logits, values = self._unroll(ro, tt, bb, valid=valid)
         lp = torch.log_softmax(logits, -1).gather(
             -1, torch.as_tensor(ro.actions[tt, bb], device=self.device)[..., None]
         )
@@ -535,7 +630,7 @@ class RecurrentPPO:
                 sel = order[groups == g]
                 tt, bb, valid = self._chunk_index(env_idx[sel], start_idx[sel], length[sel])
                 mask = torch.as_tensor(valid, device=dev)
-                logits, values = self._unroll(ro, tt, bb, obs_ids)
+                logits, values = self._unroll(ro, tt, bb, obs_ids, valid)
                 log_probs = torch.log_softmax(logits, dim=-1)
                 actions = torch.as_tensor(ro.actions[tt, bb], device=dev)
                 new_lp = log_probs.gather(-1, actions[..., None])[..., 0][mask]
@@ -589,6 +684,7 @@ class RecurrentPPO:
         out["ppo_episodes_ended"] = float((ro.dones[:-1] & act_mask).sum())
         self.n_updates += 1
         self.store.keep_last()
+        self._enc_cache.clear()
         return out
 
     # -- checkpoints -------------------------------------------------------------------------
@@ -615,6 +711,7 @@ class RecurrentPPO:
 
     def load_state_dict(self, state: dict) -> None:
         """Restore what ``state_dict`` saved; without a saved rollout the store is emptied."""
+        self._enc_cache.clear()
         self.policy.load_state_dict(state["policy"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.n_updates = int(state["n_updates"])

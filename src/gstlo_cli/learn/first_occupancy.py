@@ -50,6 +50,7 @@ import torch
 from torch import nn
 
 from gstlo_cli.learn.networks import Arch, ImageEncoder, mlp
+from gstlo_cli.learn.representation import ObsCache, unique_rows
 
 Indicator = Literal["next", "current"]
 
@@ -159,6 +160,7 @@ class FirstOccupancy:
         self.target_net.requires_grad_(False)
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=config.lr)
         self.n_updates = 0
+        self._cache = ObsCache()
 
     def _build_net(self) -> FirstOccupancyNet:
         cfg = self.config
@@ -187,17 +189,25 @@ class FirstOccupancy:
         """``F_theta(s, a)`` of every action and head: float tensor [B, n_actions, max_heads]."""
         return self.net(self._obs_tensor(obs, "values"))
 
+    def clear_cache(self) -> None:
+        """Forget the values ``act(..., cached=True)`` kept (``update`` and ``load_state_dict``
+        do this themselves)."""
+        self._cache.clear()
+
     def act(
         self,
         obs: np.ndarray,
         heads: np.ndarray,
         epsilon: float = 0.0,
         rng: np.random.Generator | None = None,
+        cached: bool = False,
     ) -> np.ndarray:
         """Greedy action of head ``heads[i]`` for row ``i`` (Appendix A), one forward pass.
 
         With probability ``epsilon`` a row takes a uniform random action instead, drawn from
-        ``rng`` (or from the learner's own seeded generator when ``rng`` is None).
+        ``rng`` (or from the learner's own seeded generator when ``rng`` is None). ``cached``:
+        take ``F_theta(s, .)`` of an observation seen since the last ``update`` from a cache
+        (the same values; the network is run only on new observations).
         """
         heads = np.asarray(heads)
         if heads.ndim != 1 or heads.shape[0] != np.shape(obs)[0]:
@@ -210,7 +220,13 @@ class FirstOccupancy:
                 f"FirstOccupancy.act: heads must lie in [0, {self.config.max_heads}), "
                 f"got {heads.min()}..{heads.max()}"
             )
-        vals = self.values(obs)  # [B, A, H]
+        if cached:
+            self._obs_tensor(obs, "act")
+            vals = torch.from_numpy(
+                self._cache.lookup(np.asarray(obs), lambda o: self.values(o).cpu().numpy())
+            )
+        else:
+            vals = self.values(obs)  # [B, A, H]
         idx = torch.as_tensor(heads, dtype=torch.long, device=vals.device)
         per_head = vals[torch.arange(vals.shape[0], device=vals.device), :, idx]  # [B, A]
         actions = per_head.argmax(dim=1).cpu().numpy().astype(np.int64)
@@ -264,7 +280,7 @@ class FirstOccupancy:
             )
         done_t = torch.as_tensor(done.astype(np.float32), device=self.device)[:, None]
         with torch.no_grad():
-            boot = self.target_net(nobs).max(dim=1).values[:, :n_active_heads]
+            boot = _forward_unique(self.target_net, nobs).max(dim=1).values[:, :n_active_heads]
         if cfg.indicator == "current":
             if reached is None:
                 raise ValueError("FirstOccupancy.update: indicator 'current' needs reached (s_t)")
@@ -318,13 +334,16 @@ class FirstOccupancy:
             )
         target = self.targets(next_obs, reached, next_done, n_active_heads, next_reached)
         a_t = torch.as_tensor(a, dtype=torch.long, device=self.device)
-        pred = self.net(o)[torch.arange(n, device=self.device), a_t, :n_active_heads]
+        pred = _forward_unique(self.net, o)[
+            torch.arange(n, device=self.device), a_t, :n_active_heads
+        ]
         loss = torch.mean((pred - target) ** 2)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if cfg.max_grad_norm is not None:
             nn.utils.clip_grad_norm_(self.net.parameters(), cfg.max_grad_norm)
         self.optimizer.step()
+        self._cache.clear()
         self.n_updates += 1
         if self.n_updates % cfg.target_update_every == 0:
             self.sync_target()
@@ -355,8 +374,19 @@ class FirstOccupancy:
 
     def load_state_dict(self, state: dict) -> None:
         """Restore what ``state_dict`` saved (same obs shape, actions and config)."""
+        self._cache.clear()
         self.net.load_state_dict(state["net"])
         self.target_net.load_state_dict(state["target_net"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.n_updates = int(state["n_updates"])
         self._gen.set_state(state["generator"])
+
+
+def _forward_unique(net: nn.Module, obs: torch.Tensor) -> torch.Tensor:
+    """``net(obs)`` with the network run once per distinct observation of the batch (a
+    speed-up: the same values, and through the gather's backward the same gradients)."""
+    first, inverse = unique_rows(obs.cpu().numpy())
+    if len(first) == obs.shape[0]:
+        return net(obs)
+    dev = obs.device
+    return net(obs[torch.as_tensor(first, device=dev)])[torch.as_tensor(inverse, device=dev)]

@@ -330,6 +330,9 @@ class Grounder:
         self._runs = None
         for p in self.explorers:
             p.clear()
+        # Caches hold values computed in other batches: a resumed run starts without them.
+        self.representation.clear_cache()
+        self.ff.clear_cache()
 
     def _reset_all(self) -> None:
         cfg = self.config
@@ -385,7 +388,7 @@ class Grounder:
         if guided.any():
             heads = run.path[np.flatnonzero(guided), run.stage[guided]]
             actions[guided] = self.ff.act(
-                run.obs[guided], heads, epsilon=cfg.ff.epsilon_guide, rng=self.rng
+                run.obs[guided], heads, epsilon=cfg.ff.epsilon_guide, rng=self.rng, cached=True
             )
         explore = ~guided
         ppo = self.explorers[k] if self.explorers else None
@@ -444,7 +447,7 @@ class Grounder:
         if not active.any() or not len(self.S_I):
             return
         idx = np.flatnonzero(active)
-        z = self.representation.embed(reached[idx])
+        z = self.representation.embed_cached(reached[idx])
         target = self._si_emb[run.path[idx, run.stage[idx]]]
         hit = np.einsum("nd,nd->n", z, target) >= cfg.similarity
         arrived = idx[hit]
@@ -694,7 +697,7 @@ class Grounder:
     def _ff_step(self, trajs: list[Trajectory]) -> None:
         cfg = self.config
         obs, act, nxt = sample_transitions(trajs, cfg.ff.batch_size, self.rng)
-        both = self.representation.embed_unique(np.concatenate([obs, nxt]))
+        both = self.representation.embed_cached(np.concatenate([obs, nxt]))
         sims = both @ self._si_emb.T >= cfg.similarity
         bits = np.zeros((len(both), self.n_heads), dtype=bool)
         bits[:, : sims.shape[1]] = sims

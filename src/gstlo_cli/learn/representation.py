@@ -104,6 +104,61 @@ def unique_rows(obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return first, inverse.ravel()
 
 
+class ObsCache:
+    """Outputs of a deterministic function of single observations, keyed by the exact bytes of
+    each observation (a speed-up only: a hit returns the value computed when the observation
+    was first seen, which is the function's value as long as the owner clears the cache
+    whenever the function's weights change).
+
+    ``lookup(obs, compute)`` returns float32 [N, ...] rows; ``compute`` is called once, on the
+    distinct observations not cached yet (in order of first occurrence). The cache empties
+    itself when it holds more than ``max_entries`` observations.
+    """
+
+    def __init__(self, max_entries: int = 65_536) -> None:
+        self.max_entries = int(max_entries)
+        self._index: dict[bytes, int] = {}
+        self._values: np.ndarray | None = None
+        self._n = 0
+
+    def __len__(self) -> int:
+        return self._n
+
+    def clear(self) -> None:
+        self._index = {}
+        self._values = None
+        self._n = 0
+
+    def lookup(self, obs: np.ndarray, compute) -> np.ndarray:
+        n = obs.shape[0]
+        flat = np.ascontiguousarray(obs).reshape(n, -1)
+        keys = [flat[i].tobytes() for i in range(n)]
+        get = self._index.get
+        idx = [get(k, -1) for k in keys]
+        if -1 in idx:
+            if self._n + n > self.max_entries:
+                self.clear()
+                idx = [-1] * n
+            new: dict[bytes, int] = {}
+            rows = []
+            for i, k in enumerate(keys):
+                if idx[i] < 0 and k not in new:
+                    new[k] = self._n + len(rows)
+                    rows.append(i)
+            values = np.asarray(compute(obs[rows]), dtype=np.float32)
+            if self._values is None:
+                self._values = np.empty((max(64, 2 * len(rows)), *values.shape[1:]), np.float32)
+            elif self._n + len(rows) > len(self._values):
+                grown = np.empty((2 * (self._n + len(rows)), *values.shape[1:]), np.float32)
+                grown[: self._n] = self._values[: self._n]
+                self._values = grown
+            self._values[self._n : self._n + len(rows)] = values
+            self._n += len(rows)
+            self._index.update(new)
+            idx = [j if j >= 0 else new[k] for j, k in zip(idx, keys, strict=True)]
+        return self._values[idx]
+
+
 class Representation:
     """``f_theta`` with its optimiser: ``embed`` (numpy in, unit vectors out) and ``update``."""
 
@@ -120,6 +175,7 @@ class Representation:
         self.device = torch.device(device)
         self._gen = torch.Generator().manual_seed(int(seed))
         self.n_updates = 0
+        self._cache = ObsCache()
         if config.kind == "pixels":
             self.net = None
             self.optimizer = None
@@ -158,6 +214,14 @@ class Representation:
             out[i : i + batch] = self.net.forward_float(x).cpu().numpy()
         return out
 
+    def embed_cached(self, obs: np.ndarray) -> np.ndarray:
+        """``embed`` through a per-observation cache that ``update``, ``load_state_dict`` and
+        ``clear_cache`` empty (for the learner's per-step use between training periods)."""
+        return self._cache.lookup(np.asarray(obs), self.embed)
+
+    def clear_cache(self) -> None:
+        self._cache.clear()
+
     def embed_unique(self, obs: np.ndarray) -> np.ndarray:
         """``embed`` computed once per distinct image (same result, faster on repeated states)."""
         first, inverse = unique_rows(obs)
@@ -172,6 +236,7 @@ class Representation:
         successors (required when ``positive_pairs == "temporal"``, ignored otherwise)."""
         if self.net is None:
             return {}
+        self._cache.clear()
         cfg = self.config
         a = torch.as_tensor(anchors, device=self.device).float() / 255.0
         if cfg.positive_pairs == "augment":
@@ -216,6 +281,7 @@ class Representation:
         return out
 
     def load_state_dict(self, state: dict) -> None:
+        self._cache.clear()
         self.n_updates = int(state["n_updates"])
         self._gen.set_state(state["generator"])
         if self.net is not None:
