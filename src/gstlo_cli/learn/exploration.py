@@ -40,7 +40,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from gstlo_cli.learn.networks import Arch, ImageEncoder
+from gstlo_cli.learn.networks import Arch, ImageEncoder, adam
 from gstlo_cli.learn.representation import ObsCache, unique_rows
 
 
@@ -90,6 +90,17 @@ def _layer_init(layer: nn.Linear, std: float) -> nn.Linear:
     nn.init.orthogonal_(layer.weight, std)
     nn.init.constant_(layer.bias, 0.0)
     return layer
+
+
+def _gru_cell(
+    gi: torch.Tensor, h: torch.Tensor, w_hh: torch.Tensor, b_hh: torch.Tensor
+) -> torch.Tensor:
+    """One step of ``nn.GRU`` (gate order r, z, n) from the input projection ``gi``."""
+    hs = h.shape[1]
+    rz = torch.sigmoid(torch.addmm(gi[:, : 2 * hs] + b_hh[: 2 * hs], h, w_hh[: 2 * hs].t()))
+    gh_n = torch.addmm(b_hh[2 * hs :], h, w_hh[2 * hs :].t())
+    n = torch.tanh(torch.addcmul(gi[:, 2 * hs :], rz[:, :hs], gh_n))
+    return torch.lerp(n, h, rz[:, hs:])
 
 
 class _GRUSequence(torch.autograd.Function):
@@ -196,8 +207,23 @@ class RecurrentPolicy(nn.Module):
         self, x: torch.Tensor, hidden: torch.Tensor, episode_start: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``step`` from CNN embeddings [B, embed_dim] already computed."""
+        return self.step_projected(self.project(x), hidden, episode_start, x)
+
+    def project(self, x: torch.Tensor) -> torch.Tensor:
+        """The GRU's input projection ``x W_ih^T + b_ih`` of CNN embeddings: [..., 3 hidden]."""
+        return nn.functional.linear(x, self.gru.weight_ih_l0, self.gru.bias_ih_l0)
+
+    def step_projected(
+        self,
+        gi: torch.Tensor,
+        hidden: torch.Tensor,
+        episode_start: torch.Tensor,
+        x: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``step`` from the GRU's input projections [B, 3 hidden] (``project``); ``x``, the
+        embeddings, is needed only when ``heads_see_embedding``."""
         h_in = hidden * (1.0 - episode_start.float())[:, None]
-        h = self.gru(x[None], h_in[None])[0][0]
+        h = _gru_cell(gi, h_in, self.gru.weight_hh_l0, self.gru.bias_hh_l0)
         logits, value = self._heads(h, x)
         return logits, value, h
 
@@ -363,9 +389,7 @@ class RecurrentPPO:
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(int(seed))
                 self.policy = self._build_policy()
-        self.optimizer = torch.optim.Adam(
-            self.policy.parameters(), lr=config.lr, eps=config.adam_eps, foreach=True
-        )
+        self.optimizer = adam(self.policy.parameters(), config.lr, self.device, config.adam_eps)
         self.store = RolloutStore()
         self.n_updates = 0
         # CNN embeddings of the observations acted on since the policy last changed.
@@ -422,12 +446,22 @@ class RecurrentPPO:
             )
         hidden = hidden.to(self.device)
         dev = self.device
-        # The CNN runs only on observations not seen since the last update (same values).
-        x = self._enc_cache.lookup(
-            obs, lambda o: self.policy.encoder(torch.as_tensor(o, device=dev)).cpu().numpy()
-        )
-        logits, value, new_hidden = self.policy.step_embedded(
-            torch.from_numpy(x).to(dev), hidden, torch.as_tensor(start, device=dev)
+        # The CNN and the GRU's input projection run only on observations not seen since the
+        # last update (same values).
+        pol = self.policy
+        see = pol.heads_see_embedding
+
+        def embed(o: np.ndarray) -> np.ndarray:
+            x = pol.encoder(torch.as_tensor(o, device=dev))
+            return (torch.cat([pol.project(x), x], 1) if see else pol.project(x)).cpu().numpy()
+
+        cached = torch.from_numpy(self._enc_cache.lookup(obs, embed)).to(dev)
+        gi = cached[:, : 3 * pol.hidden_size]
+        logits, value, new_hidden = pol.step_projected(
+            gi,
+            hidden,
+            torch.as_tensor(start, device=dev),
+            cached[:, 3 * pol.hidden_size :] if see else None,
         )
         log_probs = torch.log_softmax(logits, dim=-1)
         if deterministic:

@@ -49,7 +49,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from gstlo_cli.learn.networks import Arch, ImageEncoder, mlp
+from gstlo_cli.learn.networks import Arch, ImageEncoder, adam, mlp
 from gstlo_cli.learn.representation import ObsCache, unique_rows
 
 Indicator = Literal["next", "current"]
@@ -158,7 +158,7 @@ class FirstOccupancy:
                 self.net = self._build_net()
         self.target_net = copy.deepcopy(self.net)
         self.target_net.requires_grad_(False)
-        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=config.lr)
+        self.optimizer = adam(self.net.parameters(), config.lr, self.device)
         self.n_updates = 0
         self._cache = ObsCache()
 

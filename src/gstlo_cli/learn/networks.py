@@ -93,3 +93,13 @@ def mlp(sizes: list[int], activate_last: bool = False) -> nn.Sequential:
         if i < len(sizes) - 2 or activate_last:
             layers.append(nn.ReLU())
     return nn.Sequential(*layers)
+
+
+def adam(
+    params, lr: float, device: torch.device | str = "cpu", eps: float = 1e-8
+) -> torch.optim.Adam:
+    """Adam (the optimiser every part uses) with PyTorch's fused kernel where the device has
+    one (CPU, CUDA): the same update rule, one kernel for all parameters instead of a dozen
+    small operations per tensor."""
+    fused = torch.device(device).type in ("cpu", "cuda")
+    return torch.optim.Adam(params, lr=lr, eps=eps, fused=fused or None)

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from gstlo_cli.learn.networks import Arch, ImageEncoder
+from gstlo_cli.learn.networks import Arch, ImageEncoder, adam
 
 PositivePairs = Literal["augment", "temporal"]
 RepresentationKind = Literal["infonce", "pixels"]
@@ -189,7 +189,7 @@ class Representation:
         self.net = RepresentationNet(self.obs_shape, self.dim, config.embed_dim, config.arch).to(
             self.device
         )
-        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=config.lr, foreach=True)
+        self.optimizer = adam(self.net.parameters(), config.lr, self.device)
 
     @property
     def trainable(self) -> bool:
@@ -251,8 +251,8 @@ class Representation:
                 "RepresentationConfig.positive_pairs must be 'augment' or 'temporal', "
                 f"got {cfg.positive_pairs!r}"
             )
-        z1 = self.net.forward_float(v1)
-        z2 = self.net.forward_float(v2)
+        # Both views in one forward pass (the network has no batch statistics: same values).
+        z1, z2 = self.net.forward_float(torch.cat([v1, v2])).split(len(v1))
         logits = z1 @ z2.T / cfg.temperature
         # Identical anchors are not negatives of each other.
         first, inverse = unique_rows(np.asarray(anchors))
