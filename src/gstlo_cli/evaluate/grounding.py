@@ -405,8 +405,8 @@ def start_run(job: GroundJob, config: Any, root: Path) -> Session:
     return Session(job, config, root)
 
 
-def resume_run(root: Path) -> Session:
-    """The session of an existing run directory, restored from its last checkpoint."""
+def load_run_spec(root: Path) -> tuple[GroundJob, Any]:
+    """The job and learner config of an existing run directory (clear errors when damaged)."""
     from gstlo_cli.learn.config import LearnerConfig
 
     root = Path(root)
@@ -417,6 +417,13 @@ def resume_run(root: Path) -> Session:
         config = LearnerConfig.load(root / "config.toml")
     except FileNotFoundError:
         raise RunDirError(f"{root / 'config.toml'}: missing (learner config)") from None
+    return job, config
+
+
+def resume_run(root: Path) -> Session:
+    """The session of an existing run directory, restored from its last checkpoint."""
+    root = Path(root)
+    job, config = load_run_spec(root)
     session = Session(job, config, root)
     if (root / "checkpoint.pt").exists():
         session.load_checkpoint()

@@ -21,8 +21,14 @@ from typing import Any
 
 import numpy as np
 
-from gstlo_cli.evaluate.grounding import GroundJob, Session, run_session, start_run
-from gstlo_cli.evaluate.rundir import RunDirError, load_checkpoint, read_json
+from gstlo_cli.evaluate.grounding import (
+    GroundJob,
+    Session,
+    load_run_spec,
+    run_session,
+    start_run,
+)
+from gstlo_cli.evaluate.rundir import load_checkpoint, read_json
 
 
 class TransferError(ValueError):
@@ -45,18 +51,11 @@ def prepare_transfer(
 ) -> tuple[Session, dict[str, int]]:
     """A new run directory whose learner starts from ``old_root``'s grounded state."""
     from gstlo_cli.envs import make
-    from gstlo_cli.learn.config import LearnerConfig
     from gstlo_cli.learn.rebuild import rebuilt_from_known
     from gstlo_cli.tl import compile_fsm, symbols_of
 
     old_root = Path(old_root)
-    if not old_root.is_dir():
-        raise RunDirError(f"{old_root}: no such run directory")
-    old_job = GroundJob.from_json(read_json(old_root / "run.json", "run description"))
-    try:
-        config = LearnerConfig.load(old_root / "config.toml")
-    except FileNotFoundError:
-        raise RunDirError(f"{old_root / 'config.toml'}: missing (learner config)") from None
+    old_job, config = load_run_spec(old_root)
     checkpoint = load_checkpoint(old_root / "checkpoint.pt")
     known = grounded_symbols(old_root)
 
@@ -189,9 +188,7 @@ def run_transfer(
         "stopped": stopped,
     }
     if compare and not stopped:
-        from gstlo_cli.learn.config import LearnerConfig
-
-        config = LearnerConfig.load(Path(old_root) / "config.toml")
+        _, config = load_run_spec(Path(old_root))
         scratch_job = GroundJob(**{**session.job.__dict__})
         scratch = start_run(scratch_job, config, Path(out) / "from-scratch")
         try:
