@@ -116,18 +116,21 @@ class _GRUSequence(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, gi, h0, w_hh, b_hh):  # noqa: ANN001, ANN205
+        length, m, _ = gi.shape
         hs = h0.shape[1]
-        # r and z: b_hh and gi enter one addmm per step; n needs W_hn h + b_hn on its own.
-        gi_rz = (gi[..., : 2 * hs] + b_hh[: 2 * hs]).unbind(0)
+        # One addmm per step gives r and z's pre-activations (gi and b_hh folded into its
+        # input) and W_hn h + b_hn, which enters n through r.
+        base = torch.cat(
+            [gi[..., : 2 * hs] + b_hh[: 2 * hs], b_hh[2 * hs :].expand(length, m, hs)], dim=2
+        ).unbind(0)
         gi_n = gi[..., 2 * hs :].unbind(0)
-        w_rz = w_hh[: 2 * hs].t()
-        w_n = w_hh[2 * hs :].t()
-        b_n = b_hh[2 * hs :]
+        w_t = w_hh.t()
         h = h0
         outs, rzs, ns, ghns = [], [], [], []
-        for t in range(len(gi_rz)):
-            rz = torch.sigmoid(torch.addmm(gi_rz[t], h, w_rz))
-            gh_n = torch.addmm(b_n, h, w_n)
+        for t in range(length):
+            pre = torch.addmm(base[t], h, w_t)
+            rz = torch.sigmoid(pre[:, : 2 * hs])
+            gh_n = pre[:, 2 * hs :]
             n = torch.tanh(torch.addcmul(gi_n[t], rz[:, :hs], gh_n))
             h = torch.lerp(n, h, rz[:, hs:])
             outs.append(h)
