@@ -82,8 +82,7 @@ def test_aggregation_of_hand_made_metric_files(tmp_path):
 
 
 def test_a_rerun_skips_finished_runs_and_resumes_cut_off_ones(tmp_path):
-    from gstlo_cli.evaluate.grounding import GroundJob
-    from gstlo_cli.evaluate.methods import start_method_run
+    from gstlo_cli.evaluate.grounding import GroundJob, start_run
     from gstlo_cli.evaluate.rundir import read_jsonl
 
     exp = _exp()
@@ -103,7 +102,7 @@ def test_a_rerun_skips_finished_runs_and_resumes_cut_off_ones(tmp_path):
         checkpoint_every=c.checkpoint_every,
         method=c.method,
     )
-    session = start_method_run(job, ex.cell_config(c), Path(c.root))
+    session = start_run(job, ex.cell_config(c), Path(c.root))
     session.grounder.run(200)
     session.grounder.restart_episodes()
     session.save_checkpoint()

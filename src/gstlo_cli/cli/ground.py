@@ -42,6 +42,12 @@ def ground_command(
         str | None,
         typer.Option(help="A task file (one formula per line) or a formula. Default: built in."),
     ] = None,
+    method: Annotated[
+        str,
+        typer.Option(
+            help="gstlo, baseline1, baseline2, gstlo-options, gstlo-random-explore or naive-ppo."
+        ),
+    ] = "gstlo",
     seed: Annotated[int, typer.Option(help="Seed of the learner and the episodes.")] = 0,
     steps: Annotated[
         int | None, typer.Option(help="Environment-step budget (every step counts).")
@@ -74,7 +80,7 @@ def ground_command(
     """Ground the symbols of the tasks on a map from image observations and success bits."""
     from gstlo_cli.envs.errors import EnvOptionError
     from gstlo_cli.evaluate.rundir import RunDirError
-    from gstlo_cli.learn.config import ConfigError, LearnerConfig
+    from gstlo_cli.learn.config import ConfigError
     from gstlo_cli.tl import FormulaSyntaxError, symbols_of
     from gstlo_cli.tl.tasks import TaskFileError, read_task_argument
 
@@ -114,8 +120,15 @@ def ground_command(
                 fail("--envs must be at least 1")
             if checkpoint_every < 1:
                 fail("--checkpoint-every must be at least 1")
-            learner_config = LearnerConfig.load(config) if config else LearnerConfig()
-            learner_config.validate()
+            from gstlo_cli.evaluate.methods import check_method, default_config, load_config
+
+            try:
+                check_method(method)
+            except ValueError as exc:
+                fail(f"--method: {exc}")
+            learner_config = load_config(method, config) if config else default_config(method)
+            if hasattr(learner_config, "validate"):
+                learner_config.validate()
             # Check the tasks against the map before any learning starts.
             from gstlo_cli.envs import make
 
@@ -137,6 +150,7 @@ def ground_command(
                 steps=steps if steps is not None else DEFAULT_STEPS,
                 num_envs=envs,
                 checkpoint_every=checkpoint_every,
+                method=method,
             )
             root = (
                 out
@@ -153,15 +167,22 @@ def ground_command(
         summary, stopped = _run_with_progress(session, quiet=as_json)
     finally:
         session.close()
+    grounds = hasattr(session.grounder, "rebuilt")  # GSTLO variants; the baselines do not
     if as_json:
         print_json(_json_summary(summary))
-    else:
+    elif grounds:
         _print_result(session, summary)
+    else:
+        _print_baseline_result(summary)
     if stopped:
         resume_command = f"gstlo ground --resume {session.paths.root}"
         err_console.print(f"interrupted: checkpoint written; resume with: {resume_command}")
         raise typer.Exit(EXIT_FAILED)
-    raise typer.Exit(EXIT_OK if summary.get("unambiguous") else EXIT_FAILED)
+    if grounds:
+        succeeded = bool(summary.get("unambiguous"))
+    else:  # a baseline succeeds when it names every symbol correctly
+        succeeded = summary.get("naming_accuracy") == 1.0
+    raise typer.Exit(EXIT_OK if succeeded else EXIT_FAILED)
 
 
 def _run_with_progress(session, quiet: bool):
@@ -296,3 +317,28 @@ def _print_result(session, summary: dict[str, Any]) -> None:
             "not every symbol is grounded and named unambiguously"
             + (" (budget exhausted)" if summary.get("budget_exhausted") else "")
         )
+
+
+def _fmt(value: float | None) -> str:
+    return "-" if value is None else f"{value:.2f}"
+
+
+def _print_baseline_result(summary: dict[str, Any]) -> None:
+    from rich.table import Table
+
+    labeling = summary.get("labeling") or {}
+    if labeling:
+        table = Table(title="labeling (read from the classifier)")
+        columns = sorted({k for row in labeling.values() for k in row})
+        table.add_column("symbol")
+        for col in columns:
+            table.add_column(col)
+        for symbol, row in labeling.items():
+            table.add_row(symbol, *(str(row.get(c, "-")) for c in columns))
+        console.print(table)
+    console.print(
+        f"accuracy {_fmt(summary.get('accuracy'))}  "
+        f"naming accuracy {_fmt(summary.get('naming_accuracy'))}  "
+        f"success rate {_fmt(summary.get('success_rate'))}  "
+        f"env steps {summary.get('env_steps', 0):,}  run {summary.get('run_dir')}"
+    )

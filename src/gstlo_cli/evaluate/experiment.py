@@ -2,7 +2,7 @@
 
 An experiment has one or more *panels* (an environment with its options, as the sub-figures of
 Figs. 7, 8, 11 and 12); each panel runs the grid methods x tasks x seeds, every cell one run
-directory ``<out>/<panel>/<method>/task<i>-seed<s>`` made by ``methods.start_method_run`` and
+directory ``<out>/<panel>/<method>/task<i>-seed<s>`` made by ``grounding.start_run`` and
 driven by ``grounding.run_session``, exactly as ``gstlo ground`` runs one job. Tasks are drawn by
 ``tl.sampler.sample_tasks`` over all symbols of the panel's map (``subgoals`` symbol occurrences
 each, default: as many as the map has symbols; reproducible from ``task_seed``), and every method
@@ -11,7 +11,7 @@ gets the same tasks and seeds.
 Cells run in a local process pool (``workers`` at a time; each worker uses one torch thread, so
 ``workers`` is about the number of cores used) or on a Ray cluster (``ray_address``; Ray is the
 scheduler, one CPU per cell). A rerun skips cells whose ``summary.json`` exists and resumes the
-ones that were cut off (``methods.resume_method_run``); a failed cell is recorded with its error
+ones that were cut off (``grounding.resume_run``); a failed cell is recorded with its error
 and the others go on.
 
 Aggregation (``aggregate``): each run's ``metrics.jsonl`` (keys ``env_steps``, ``accuracy``,
@@ -269,14 +269,13 @@ def run_cell(cell: Cell) -> dict[str, Any]:
         import torch
 
         torch.set_num_threads(1)
-        from gstlo_cli.evaluate.grounding import GroundJob, run_session
-        from gstlo_cli.evaluate.methods import resume_method_run, start_method_run
+        from gstlo_cli.evaluate.grounding import GroundJob, resume_run, run_session, start_run
 
         state = cell_state(cell)
         if state == "done":
             return {"cell": cell.label, "status": "skipped"}
         if state == "partial":
-            session = resume_method_run(Path(cell.root))
+            session = resume_run(Path(cell.root))
         else:
             job = GroundJob(
                 env=cell.env,
@@ -288,7 +287,7 @@ def run_cell(cell: Cell) -> dict[str, Any]:
                 checkpoint_every=cell.checkpoint_every,
                 method=cell.method,
             )
-            session = start_method_run(job, cell_config(cell), Path(cell.root))
+            session = start_run(job, cell_config(cell), Path(cell.root))
         try:
             summary, _ = run_session(session)
         finally:

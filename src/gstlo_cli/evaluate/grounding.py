@@ -394,37 +394,45 @@ _METRIC_KEYS = (
 )
 
 
-def start_run(job: GroundJob, config: Any, root: Path) -> Session:
-    """A new run directory (refusing a non-empty one) and its session."""
+def _make_session(job: GroundJob, config: Any, root: Path) -> Any:
+    """The session of ``job.method``: GSTLO and its variants here, the baselines beside."""
+    from gstlo_cli.evaluate.baselines import BASELINE_METHODS, BaselineSession
+
+    if job.method in BASELINE_METHODS:
+        return BaselineSession(job, config, root)
+    return Session(job, config, root)
+
+
+def start_run(job: GroundJob, config: Any, root: Path) -> Any:
+    """A new run directory (refusing a non-empty one) and its session, for any method."""
+    from gstlo_cli.evaluate.methods import check_method
+
+    check_method(job.method)
     root = Path(root)
     if root.exists() and any(root.iterdir()):
         raise RunDirError(f"{root}: the run directory exists and is not empty (use --resume)")
     root.mkdir(parents=True, exist_ok=True)
     atomic_write_json(root / "run.json", job.to_json())
     atomic_write_text(root / "config.toml", config.to_toml())
-    return Session(job, config, root)
+    return _make_session(job, config, root)
 
 
 def load_run_spec(root: Path) -> tuple[GroundJob, Any]:
-    """The job and learner config of an existing run directory (clear errors when damaged)."""
-    from gstlo_cli.learn.config import LearnerConfig
+    """The job and config of an existing run directory (clear errors when damaged)."""
+    from gstlo_cli.evaluate.methods import load_config
 
     root = Path(root)
     if not root.is_dir():
         raise RunDirError(f"{root}: no such run directory")
     job = GroundJob.from_json(read_json(root / "run.json", "run description"))
-    try:
-        config = LearnerConfig.load(root / "config.toml")
-    except FileNotFoundError:
-        raise RunDirError(f"{root / 'config.toml'}: missing (learner config)") from None
-    return job, config
+    return job, load_config(job.method, root / "config.toml")
 
 
-def resume_run(root: Path) -> Session:
+def resume_run(root: Path) -> Any:
     """The session of an existing run directory, restored from its last checkpoint."""
     root = Path(root)
     job, config = load_run_spec(root)
-    session = Session(job, config, root)
+    session = _make_session(job, config, root)
     if (root / "checkpoint.pt").exists():
         session.load_checkpoint()
     # Metrics written after the checkpoint will be written again by the resumed run.

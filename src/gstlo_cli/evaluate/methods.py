@@ -10,22 +10,17 @@
 - ``baseline2``: Umili et al. (``learn.baseline2``), Section V-A;
 - ``naive-ppo``: sb3-contrib recurrent PPO on the task reward (``learn.naive_ppo``), Fig. 8.
 
-``start_method_run`` / ``resume_method_run`` start or resume a run directory of any method:
-GSTLO variants through ``evaluate.grounding.start_run`` / ``resume_run``, the baselines through
-``evaluate.baselines.BaselineSession`` with the same directory layout. (Once
-``grounding.start_run``/``resume_run`` dispatch on ``job.method`` themselves, these two become
-plain calls of them.)
+``evaluate.grounding.start_run`` / ``resume_run`` start or resume a run directory of any of
+them: GSTLO variants as ``grounding.Session``, the baselines as ``baselines.BaselineSession``,
+with the same directory layout.
 """
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
-from gstlo_cli.evaluate.baselines import BASELINE_METHODS, BaselineSession
-from gstlo_cli.evaluate.grounding import GroundJob, resume_run, start_run
-from gstlo_cli.evaluate.rundir import RunDirError, atomic_write_json, atomic_write_text, read_json
+from gstlo_cli.evaluate.rundir import RunDirError
 
 METHODS = (
     "gstlo",
@@ -90,36 +85,3 @@ def load_config(method: str, path: Path) -> Any:
     except FileNotFoundError:
         raise RunDirError(f"{path}: missing (learner config)") from None
     return cls.from_toml(text)
-
-
-def start_method_run(job: GroundJob, config: Any, root: Path) -> Any:
-    """A new run directory of ``job.method`` and its session (refusing a non-empty directory)."""
-    check_method(job.method)
-    if job.method not in BASELINE_METHODS:
-        return start_run(job, config, root)
-    root = Path(root)
-    if root.exists() and any(root.iterdir()):
-        raise RunDirError(f"{root}: the run directory exists and is not empty (use --resume)")
-    root.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(root / "run.json", job.to_json())
-    atomic_write_text(root / "config.toml", config.to_toml())
-    return BaselineSession(job, config, root)
-
-
-def resume_method_run(root: Path) -> Any:
-    """The session of an existing run directory of any method, from its last checkpoint."""
-    from gstlo_cli.evaluate.rundir import read_jsonl
-
-    root = Path(root)
-    if not root.is_dir():
-        raise RunDirError(f"{root}: no such run directory")
-    job = GroundJob.from_json(read_json(root / "run.json", "run description"))
-    if job.method not in BASELINE_METHODS:
-        return resume_run(root)
-    session = BaselineSession(job, load_config(job.method, root / "config.toml"), root)
-    if session.paths.checkpoint.exists():
-        session.load_checkpoint()
-    steps = session.grounder.env_steps
-    kept = [r for r in read_jsonl(session.paths.metrics) if r.get("env_steps", 0) <= steps]
-    atomic_write_text(session.paths.metrics, "".join(json.dumps(r) + "\n" for r in kept))
-    return session
