@@ -15,15 +15,6 @@ OBS_SHAPE = (3, N_CELLS, 3)
 TINY = {"hidden_size": 8, "embed_dim": 32, "steps_per_update": 64, "minibatch_size": 32}
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    """Two threads on a shared 2-core machine thrash; one is faster and deterministic."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 class Corridor:
     """B corridors of N_CELLS as 3 x N images; start left, reward 10 at the right end.
 

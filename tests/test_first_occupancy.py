@@ -22,15 +22,6 @@ FREE = np.argwhere(~WALL)
 SMALL = {"embed_dim": 64}  # tiny encoder output for speed; the default (512) is checked apart
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    """Two threads on a shared 2-core machine thrash; one is faster and deterministic."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def step(pos: np.ndarray, actions: np.ndarray) -> np.ndarray:
     """Batched move; bumping into the edge or the wall stays put."""
     nxt = np.clip(pos + MOVES[actions], 0, SIZE - 1)

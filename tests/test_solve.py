@@ -29,14 +29,6 @@ from gstlo_cli.tl import compile_fsm
 runner = CliRunner()
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 # -- path choice ----------------------------------------------------------------------------
 
 
