@@ -29,6 +29,12 @@ Decisions where the paper is vague:
   kept, untrained, as the first step of the next rollout, so no extra forward pass is needed.
 - **Gradient clipping** is 1.0 (Table I's "gradient clipping"); the clip range (0.2), epochs
   (4), advantage normalisation and value clipping, which Table I omits, follow CleanRL.
+
+Speed (the same computation, made cheaper; ``bench/bench_learner.py`` measures it): ``update``
+runs the CNN and the GRU's input projection once per distinct observation of a minibatch, and
+the recurrence through ``_GRUSequence`` (the function of ``nn.GRU`` with a hand-written backward
+pass); ``act`` keeps the input projection of every observation seen since the last update in a
+per-observation cache (emptied by ``update``, ``clear`` and ``load_state_dict``).
 """
 
 from __future__ import annotations

@@ -37,6 +37,10 @@ Decisions where the paper is vague (each documented at the field or function tha
   property of the map's dynamics, not of the task, so a caller should pass ``False`` for episodes
   that ended by success or time limit (the map goes on) and ``True`` only where ``s_{t+1}`` is
   truly absorbing or absent.
+
+Speed only (same values): ``update`` runs the online and target networks once per distinct
+observation of the batch; ``act(..., cached=True)`` takes ``F_theta(s, .)`` of observations seen
+since the last ``update`` from a cache.
 """
 
 from __future__ import annotations

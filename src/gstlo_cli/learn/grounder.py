@@ -42,6 +42,10 @@ Decisions where the paper is vague are documented on ``LearnerConfig`` fields an
   environment with a seed derived from the run seed and the number of episodes so far;
   ``restart_episodes()`` does the same to a running grounder, so an uninterrupted run that calls
   it at each checkpoint follows exactly the path of a resumed one.
+- Speed: per-step arrival detection, FF guidance and the FF targets read ``f_theta`` and
+  ``F_theta`` through per-observation caches, emptied when those networks change and by
+  ``restart_episodes`` / ``load_state_dict`` (so a resumed run recomputes what an uninterrupted
+  one recomputes, and the two stay identical).
 """
 
 from __future__ import annotations

@@ -15,6 +15,10 @@ successor in the trajectory (CPC-style; makes neighbouring cells similar, which 
 threshold, kept for comparison). Identical observations drawn twice into one batch are masked
 out of each other's negatives. ``kind = "pixels"`` replaces the network by the normalised,
 centred raw pixels (an ablation: no learned representation).
+
+Speed only: ``embed_cached`` keeps the embedding of every observation seen since the last
+``update`` (``ObsCache``, keyed by the observation's bytes); the learner's per-step uses go
+through it.
 """
 
 from __future__ import annotations
@@ -112,11 +116,11 @@ class ObsCache:
 
     ``lookup(obs, compute)`` returns float32 [N, ...] rows; ``compute`` is called once, on the
     distinct observations not cached yet (in order of first occurrence). The cache empties
-    itself when it holds more than ``max_entries`` observations.
+    itself before its keys and values would take more than ``max_bytes``.
     """
 
-    def __init__(self, max_entries: int = 65_536) -> None:
-        self.max_entries = int(max_entries)
+    def __init__(self, max_bytes: int = 128 << 20) -> None:
+        self.max_bytes = int(max_bytes)
         self._index: dict[bytes, int] = {}
         self._values: np.ndarray | None = None
         self._n = 0
@@ -131,12 +135,15 @@ class ObsCache:
 
     def lookup(self, obs: np.ndarray, compute) -> np.ndarray:
         n = obs.shape[0]
+        if n == 0:
+            return np.asarray(compute(obs), dtype=np.float32)
         flat = np.ascontiguousarray(obs).reshape(n, -1)
         keys = [flat[i].tobytes() for i in range(n)]
         get = self._index.get
         idx = [get(k, -1) for k in keys]
         if -1 in idx:
-            if self._n + n > self.max_entries:
+            row_bytes = flat.shape[1] + (self._values[0].nbytes if self._values is not None else 0)
+            if self._values is not None and (self._n + n) * row_bytes > self.max_bytes:
                 self.clear()
                 idx = [-1] * n
             new: dict[bytes, int] = {}
