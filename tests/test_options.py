@@ -59,3 +59,20 @@ def test_an_option_learns_to_reach_its_subgoal():
     again.load_state_dict(torch.load(buf, weights_only=True))
     heads = np.zeros(len(obs[:50]), np.int64)
     np.testing.assert_array_equal(again.act(obs[:50], heads), options.act(obs[:50], heads))
+
+
+def test_gstlo_options_method_runs_through_the_grounder(tmp_path):
+    """The Fig. 11 ablation: the grounder guides with one option per subgoal instead of FF."""
+    from gstlo_cli.envs import make_vector
+    from gstlo_cli.learn.config import LearnerConfig
+    from gstlo_cli.learn.grounder import Grounder
+    from gstlo_cli.learn.options import SubgoalOptions
+
+    config = LearnerConfig(guidance="options", exploration="random")
+    config.validate()
+    env = make_vector("letter", 4, "a;b", size=5, letters=2, max_steps=30)
+    grounder = Grounder([env], ["a;b"], config, seed=0)
+    assert isinstance(grounder.ff, SubgoalOptions)
+    grounder.run(2000)
+    assert grounder.env_steps >= 2000
+    env.close()

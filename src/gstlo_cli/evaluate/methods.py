@@ -4,9 +4,8 @@
 - ``baseline1``: eq. 5 without pre_FR (``LearnerConfig(pre_fr=False)``), Section V-A;
 - ``gstlo-random-explore``: uniform random actions after the working node
   (``LearnerConfig(exploration="random")``), Fig. 12;
-- ``gstlo-options``: one option per learned subgoal instead of the FF (Fig. 11); needs the
-  grounder to call ``learn.options.SubgoalOptions`` (see that module); until it does,
-  asking for it raises a clear error;
+- ``gstlo-options``: one option per learned subgoal instead of the FF (Fig. 11),
+  ``LearnerConfig(guidance="options")``, ``learn.options.SubgoalOptions``;
 - ``baseline2``: Umili et al. (``learn.baseline2``), Section V-A;
 - ``naive-ppo``: sb3-contrib recurrent PPO on the task reward (``learn.naive_ppo``), Fig. 8.
 
@@ -32,23 +31,9 @@ METHODS = (
 )
 
 
-def _gstlo_supports_options() -> bool:
-    from typing import get_args
-
-    from gstlo_cli.learn.config import Guidance
-
-    return "options" in get_args(Guidance)
-
-
 def check_method(method: str) -> None:
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
-    if method == "gstlo-options" and not _gstlo_supports_options():
-        raise ValueError(
-            "method 'gstlo-options' needs the grounder's option guidance "
-            "(LearnerConfig.guidance = 'options', see gstlo_cli.learn.options); "
-            "this build of the learner does not have it yet"
-        )
 
 
 def default_config(method: str) -> Any:
@@ -69,7 +54,7 @@ def default_config(method: str) -> Any:
     if method == "gstlo-random-explore":
         return LearnerConfig(exploration="random")
     if method == "gstlo-options":
-        return LearnerConfig(guidance="options")  # type: ignore[arg-type]
+        return LearnerConfig(guidance="options")
     return LearnerConfig()
 
 

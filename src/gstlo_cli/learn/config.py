@@ -28,7 +28,7 @@ from gstlo_cli.learn.importance import ImportanceConfig
 from gstlo_cli.learn.representation import RepresentationConfig
 
 Exploration = Literal["ppo", "random"]
-Guidance = Literal["ff", "none"]
+Guidance = Literal["ff", "none", "options"]
 
 
 class ConfigError(ValueError):
@@ -60,7 +60,11 @@ class LearnerConfig:
     guidance: Guidance = "ff"
     """How the path v0 -> working node is followed: "ff" (greedy FF heads, Algorithm 1 line 8)
     or "none" (pi_exp from the start; a trajectory is conditioned when it passes the path's
-    important states in order by itself)."""
+    important states in order by itself) or "options" (one separately trained option per
+    learned subgoal instead of FF: the Fig. 11 ablation, ``learn.options``)."""
+    ff_final_updates: int = 2000
+    """F_theta steps on B_P and B_N once every task is fully rebuilt (no environment steps), so
+    the heads of the last states found are trained before zero-shot use (paper silent)."""
     stage_step_limit: int = 60
     """Steps allowed to reach each important state of the path under FF guidance; on failure
     the episode goes on with pi_exp and is not conditioned on the working node."""
@@ -156,10 +160,12 @@ class LearnerConfig:
         _positive(self, "", ["min_positive_per_node", "leaf_min_arrivals", "max_node_trajectories"])
         _positive(self, "", ["buffer_capacity_states", "max_episode_steps", "metrics_every"])
         _unit_interval(self, "", ["similarity", "leaf_fraction"])
+        if self.ff_final_updates < 0:
+            raise ConfigError("ff_final_updates", "must be >= 0")
         if self.max_important_states is not None and self.max_important_states < 1:
             raise ConfigError("max_important_states", "must be >= 1 or none")
         _choice(self, "", "exploration", ("ppo", "random"))
-        _choice(self, "", "guidance", ("ff", "none"))
+        _choice(self, "", "guidance", ("ff", "none", "options"))
         r = self.representation
         _choice(r, "representation.", "kind", ("infonce", "pixels"))
         _choice(r, "representation.", "positive_pairs", ("augment", "temporal"))

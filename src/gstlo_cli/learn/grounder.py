@@ -203,7 +203,12 @@ class Grounder:
         from gstlo_cli.learn.first_occupancy import FirstOccupancy
 
         ff_cfg = dataclasses.replace(cfg.ff, max_heads=self.n_heads)
-        self.ff = FirstOccupancy(self.obs_shape, self.n_actions, ff_cfg, device, self.seed + 1)
+        if cfg.guidance == "options":
+            from gstlo_cli.learn.options import SubgoalOptions
+
+            self.ff = SubgoalOptions(self.obs_shape, self.n_actions, ff_cfg, device, self.seed + 1)
+        else:
+            self.ff = FirstOccupancy(self.obs_shape, self.n_actions, ff_cfg, device, self.seed + 1)
         self.explorers: list[Any] = []
         if cfg.exploration == "ppo":
             from gstlo_cli.learn.exploration import RecurrentPPO
@@ -232,6 +237,7 @@ class Grounder:
         self._recent = [deque(maxlen=100) for _ in tasks]
         self._node_stats = [{"arrivals": 0, "leaf_hits": 0, "positives": 0} for _ in tasks]
         self._pending: list[list[ImportantState]] = [[] for _ in tasks]
+        self._ff_finished = False
         self._losses: dict[str, float] = {}
         self._runs: list[_TaskRun] | None = None
         self._period = cfg.train_every * sum(int(e.num_envs) for e in envs)
@@ -325,6 +331,12 @@ class Grounder:
                     self._wall += time.perf_counter() - start
                     start = time.perf_counter()
                     on_metrics(self.metrics())
+            if self.done and not self._ff_finished and self.S_I:
+                # Train the FF heads of the states found last before zero-shot use.
+                self._ff_finished = True
+                trajs = self._all_trajectories()
+                for _ in range(self.config.ff_final_updates):
+                    self._ff_step(trajs)
         finally:
             self._wall += time.perf_counter() - start
         return self.metrics()
@@ -387,7 +399,8 @@ class Grounder:
         run = self._runs[k]
         env = self.envs[k]
         n = run.n
-        guided = self._guided(run) if cfg.guidance == "ff" else np.zeros(n, dtype=bool)
+        guides = cfg.guidance in ("ff", "options")
+        guided = self._guided(run) if guides else np.zeros(n, dtype=bool)
         actions = np.zeros(n, dtype=np.int64)
         if guided.any():
             heads = run.path[np.flatnonzero(guided), run.stage[guided]]
@@ -425,7 +438,7 @@ class Grounder:
                 explore,
                 extras,
             )
-        self._advance_stages(run, reached, guided if cfg.guidance == "ff" else None)
+        self._advance_stages(run, reached, guided if guides else None)
 
         new_ids = np.full(n, -1, dtype=np.int64)
         if ended.any():
@@ -744,6 +757,7 @@ class Grounder:
                 {k: v for k, v in dataclasses.asdict(s).items() if k != "obs"} for s in self.S_I
             ],
             "rng": self.rng.bit_generator.state,
+            "ff_finished": self._ff_finished,
             "wall_seconds": self._wall,
             "log": list(self.log),
         }
@@ -795,6 +809,7 @@ class Grounder:
             for i, d in enumerate(meta["important_states"])
         ]
         self.rng.bit_generator.state = meta["rng"]
+        self._ff_finished = bool(meta.get("ff_finished", False))
         self._wall = float(meta["wall_seconds"])
         self.log = list(meta["log"])
         self.representation.load_state_dict(state["representation"])

@@ -98,6 +98,9 @@ class SubgoalOptions:
 
     # -- acting --------------------------------------------------------------------------------
 
+    def clear_cache(self) -> None:
+        """FF's interface; options keep no cache of values."""
+
     @torch.no_grad()
     def act(
         self,
@@ -105,8 +108,11 @@ class SubgoalOptions:
         heads: np.ndarray,
         epsilon: float = 0.0,
         rng: np.random.Generator | None = None,
+        cached: bool = False,
     ) -> np.ndarray:
-        """Greedy action of option ``heads[i]`` for row ``i``; epsilon-random like FF's act."""
+        """Greedy action of option ``heads[i]`` for row ``i``; epsilon-random like FF's act.
+
+        ``cached`` is accepted for FF's signature: options keep no value cache."""
         heads = np.asarray(heads)
         b = np.shape(obs)[0]
         if heads.ndim != 1 or heads.shape[0] != b:
