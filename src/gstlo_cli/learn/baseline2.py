@@ -59,9 +59,9 @@ import torch
 from torch import nn
 
 from gstlo_cli.learn.buffers import Trajectory, TrajectoryBuffer
-from gstlo_cli.learn.config import ConfigError, _from_dict, _to_dict, _toml_value
+from gstlo_cli.learn.config import ConfigError, dataclass_from_dict, dataclass_to_dict, toml_value
 from gstlo_cli.learn.exploration import PPOConfig
-from gstlo_cli.learn.grounder import MetricsHook, Observer, _final_obs, _success_bits
+from gstlo_cli.learn.grounder import MetricsHook, Observer, final_obs, success_bits
 from gstlo_cli.learn.networks import Arch, ImageEncoder
 from gstlo_cli.learn.representation import unique_rows
 
@@ -131,13 +131,13 @@ class Baseline2Config:
             raise ConfigError("lr", "must be > 0")
 
     def to_dict(self) -> dict[str, Any]:
-        return _to_dict(self)
+        return dataclass_to_dict(self)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Baseline2Config:
         if not isinstance(data, dict):
             raise ConfigError("<root>", f"expected a table/object, got {type(data).__name__}")
-        cfg = _from_dict(cls, data, "")
+        cfg = dataclass_from_dict(cls, data, "")
         cfg.validate()
         return cfg
 
@@ -151,12 +151,12 @@ class Baseline2Config:
 
 def dataclass_toml(cfg: Any) -> str:
     """TOML of a config dataclass: top-level scalars, then one ``[table]`` per nested section."""
-    data = _to_dict(cfg)
-    top = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)]
+    data = dataclass_to_dict(cfg)
+    top = [f"{k} = {toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)]
     parts = ["\n".join(top)]
     for k, v in data.items():
         if isinstance(v, dict):
-            body = "\n".join(f"{kk} = {_toml_value(vv)}" for kk, vv in v.items())
+            body = "\n".join(f"{kk} = {toml_value(vv)}" for kk, vv in v.items())
             parts.append(f"[{k}]\n{body}")
     return "\n\n".join(parts) + "\n"
 
@@ -492,10 +492,10 @@ class Baseline2:
             actions = self.rng.integers(0, self.n_actions, size=n)
         next_obs, rewards, term, trunc, infos = env.step(actions)
         ended = np.asarray(term, dtype=bool) | np.asarray(trunc, dtype=bool)
-        success = _success_bits(rewards, infos, ended)
+        success = success_bits(rewards, infos, ended)
         reached = np.array(next_obs, dtype=np.uint8, copy=True)
         if ended.any():
-            reached[ended] = _final_obs(infos, ended, next_obs)
+            reached[ended] = final_obs(infos, ended, next_obs)
         if run.t.max() + 1 >= run.ep_act.shape[1]:
             run.grow()
         rows = np.arange(n)
@@ -613,7 +613,7 @@ class Baseline2:
 
     def state_dict(self) -> dict[str, Any]:
         """Everything but the episodes in progress; tensors and JSON-able values only."""
-        from gstlo_cli.learn.grounder import _tensors
+        from gstlo_cli.learn.grounder import tensor_tree
 
         meta = {
             "config": self.config.to_dict(),
@@ -635,12 +635,12 @@ class Baseline2:
             "classifier": self.classifier.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "explorers": [p.state_dict(include_rollout=False) for p in self.explorers],
-            "buffer": _tensors(self.buffer.state_dict()),
+            "buffer": tensor_tree(self.buffer.state_dict()),
             "torch_rng": torch.get_rng_state(),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        from gstlo_cli.learn.grounder import _arrays
+        from gstlo_cli.learn.grounder import array_tree
 
         meta = state["meta"]
         if list(meta["tasks"]) != list(self.tasks):
@@ -662,6 +662,6 @@ class Baseline2:
         self.optimizer.load_state_dict(state["optimizer"])
         for p, s in zip(self.explorers, state["explorers"], strict=True):
             p.load_state_dict(s)
-        self.buffer.load_state_dict(_arrays(state["buffer"]))
+        self.buffer.load_state_dict(array_tree(state["buffer"]))
         torch.set_rng_state(state["torch_rng"])
         self._runs = None

@@ -101,13 +101,13 @@ class LearnerConfig:
     # -- round trip --------------------------------------------------------------------------
 
     def to_dict(self) -> dict[str, Any]:
-        return _to_dict(self)
+        return dataclass_to_dict(self)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> LearnerConfig:
         if not isinstance(data, dict):
             raise ConfigError("<root>", f"expected a table/object, got {type(data).__name__}")
-        cfg = _from_dict(cls, data, "")
+        cfg = dataclass_from_dict(cls, data, "")
         cfg.validate()
         return cfg
 
@@ -124,11 +124,11 @@ class LearnerConfig:
 
     def to_toml(self) -> str:
         data = self.to_dict()
-        top = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)]
+        top = [f"{k} = {toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)]
         parts = ["\n".join(top)]
         for k, v in data.items():
             if isinstance(v, dict):
-                body = "\n".join(f"{kk} = {_toml_value(vv)}" for kk, vv in v.items())
+                body = "\n".join(f"{kk} = {toml_value(vv)}" for kk, vv in v.items())
                 parts.append(f"[{k}]\n{body}")
         return "\n\n".join(parts) + "\n"
 
@@ -195,15 +195,15 @@ class LearnerConfig:
 # -- helpers -------------------------------------------------------------------------------
 
 
-def _to_dict(obj: Any) -> Any:
+def dataclass_to_dict(obj: Any) -> Any:
     if dataclasses.is_dataclass(obj):
-        return {f.name: _to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+        return {f.name: dataclass_to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
     if isinstance(obj, tuple):
-        return [_to_dict(x) for x in obj]
+        return [dataclass_to_dict(x) for x in obj]
     return obj
 
 
-def _from_dict(cls: type, data: dict[str, Any], prefix: str) -> Any:
+def dataclass_from_dict(cls: type, data: dict[str, Any], prefix: str) -> Any:
     hints = get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - names)
@@ -220,7 +220,7 @@ def _coerce(tp: Any, value: Any, key: str) -> Any:
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
             raise ConfigError(key, f"expected a table, got {type(value).__name__}")
-        return _from_dict(tp, value, key + ".")
+        return dataclass_from_dict(tp, value, key + ".")
     if origin in (typing.Union, types.UnionType):
         args = get_args(tp)
         if type(None) in args and (value is None or value in ("none", "null")):
@@ -263,7 +263,7 @@ def _coerce(tp: Any, value: Any, key: str) -> Any:
     return value
 
 
-def _toml_value(v: Any) -> str:
+def toml_value(v: Any) -> str:
     if v is None:
         return '"none"'
     if isinstance(v, bool):
@@ -273,7 +273,7 @@ def _toml_value(v: Any) -> str:
     if isinstance(v, str):
         return json.dumps(v)
     if isinstance(v, list):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
     raise TypeError(f"cannot write {v!r} as TOML")
 
 

@@ -418,10 +418,10 @@ class Grounder:
 
         next_obs, rewards, term, trunc, infos = env.step(actions)
         ended = np.asarray(term, dtype=bool) | np.asarray(trunc, dtype=bool)
-        success = _success_bits(rewards, infos, ended)
+        success = success_bits(rewards, infos, ended)
         reached = np.array(next_obs, dtype=np.uint8, copy=True)
         if ended.any():
-            reached[ended] = _final_obs(infos, ended, next_obs)
+            reached[ended] = final_obs(infos, ended, next_obs)
 
         if run.t.max() + 1 >= run.ep_act.shape[1]:
             run.grow()
@@ -776,8 +776,8 @@ class Grounder:
             "ff": self.ff.state_dict(),
             "importance": [imp.state_dict() for imp in self.importance],
             "explorers": [p.state_dict(include_rollout=False) for p in self.explorers],
-            "positive": _tensors(self.positive.state_dict()),
-            "negative": _tensors(self.negative.state_dict()),
+            "positive": tensor_tree(self.positive.state_dict()),
+            "negative": tensor_tree(self.negative.state_dict()),
             "torch_rng": torch.get_rng_state(),
         }
 
@@ -818,8 +818,8 @@ class Grounder:
             imp.load_state_dict(s)
         for p, s in zip(self.explorers, state["explorers"], strict=True):
             p.load_state_dict(s)
-        self.positive.load_state_dict(_arrays(state["positive"]))
-        self.negative.load_state_dict(_arrays(state["negative"]))
+        self.positive.load_state_dict(array_tree(state["positive"]))
+        self.negative.load_state_dict(array_tree(state["negative"]))
         torch.set_rng_state(state["torch_rng"])
         self._si_emb = np.zeros((0, self.representation.dim), dtype=np.float32)
         self._refresh_si()
@@ -829,7 +829,7 @@ class Grounder:
 # -- helpers --------------------------------------------------------------------------------
 
 
-def _success_bits(rewards: Any, infos: dict, ended: np.ndarray) -> np.ndarray:
+def success_bits(rewards: Any, infos: dict, ended: np.ndarray) -> np.ndarray:
     """The success bit of each env's step: reward > 0, ``info["success"]``, or (gymnasium's
     SyncVectorEnv, where the step info of an ended episode moves) ``final_info["success"]``."""
     bits = np.asarray(rewards, dtype=np.float64) > 0
@@ -845,7 +845,7 @@ def _success_bits(rewards: Any, infos: dict, ended: np.ndarray) -> np.ndarray:
     return bits
 
 
-def _final_obs(infos: dict, ended: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
+def final_obs(infos: dict, ended: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
     """The last observation of each ended episode (``info["final_obs"]``), [n_ended, H, W, C]."""
     if "final_obs" not in infos:
         raise ValueError(
@@ -859,23 +859,23 @@ def _final_obs(infos: dict, ended: np.ndarray, next_obs: np.ndarray) -> np.ndarr
     return np.stack([np.asarray(fo[i], dtype=np.uint8) for i in idx])
 
 
-def _tensors(obj: Any) -> Any:
+def tensor_tree(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
         return torch.from_numpy(np.ascontiguousarray(obj))
     if isinstance(obj, dict):
-        return {k: _tensors(v) for k, v in obj.items()}
+        return {k: tensor_tree(v) for k, v in obj.items()}
     if isinstance(obj, list | tuple):
-        return [_tensors(v) for v in obj]
+        return [tensor_tree(v) for v in obj]
     return obj
 
 
-def _arrays(obj: Any) -> Any:
+def array_tree(obj: Any) -> Any:
     if isinstance(obj, torch.Tensor):
         return obj.numpy()
     if isinstance(obj, dict):
-        return {k: _arrays(v) for k, v in obj.items()}
+        return {k: array_tree(v) for k, v in obj.items()}
     if isinstance(obj, list):
-        return [_arrays(v) for v in obj]
+        return [array_tree(v) for v in obj]
     return obj
 
 

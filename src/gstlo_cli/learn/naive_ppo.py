@@ -37,8 +37,8 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.vec_env import VecEnv
 
 from gstlo_cli.learn.baseline2 import dataclass_toml, read_toml
-from gstlo_cli.learn.config import ConfigError, _from_dict, _to_dict
-from gstlo_cli.learn.grounder import MetricsHook, Observer, _final_obs, _success_bits
+from gstlo_cli.learn.config import ConfigError, dataclass_from_dict, dataclass_to_dict
+from gstlo_cli.learn.grounder import MetricsHook, Observer, final_obs, success_bits
 from gstlo_cli.learn.networks import Arch, ImageEncoder
 
 
@@ -79,13 +79,13 @@ class NaivePPOConfig:
             raise ConfigError("lr", "must be > 0")
 
     def to_dict(self) -> dict[str, Any]:
-        return _to_dict(self)
+        return dataclass_to_dict(self)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> NaivePPOConfig:
         if not isinstance(data, dict):
             raise ConfigError("<root>", f"expected a table/object, got {type(data).__name__}")
-        cfg = _from_dict(cls, data, "")
+        cfg = dataclass_from_dict(cls, data, "")
         cfg.validate()
         return cfg
 
@@ -142,12 +142,12 @@ class _Adapter(VecEnv):
         obs, rewards, term, trunc, infos = self.env.step(self._actions)
         term = np.asarray(term, dtype=bool)
         ended = term | np.asarray(trunc, dtype=bool)
-        success = _success_bits(rewards, infos, ended)
+        success = success_bits(rewards, infos, ended)
         out_infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
         self.t += 1
         new_ids = np.full(self.num_envs, -1, dtype=np.int64)
         if ended.any():
-            final = _final_obs(infos, ended, obs)
+            final = final_obs(infos, ended, obs)
             for j, i in enumerate(np.flatnonzero(ended)):
                 out_infos[i] = {
                     "terminal_observation": np.ascontiguousarray(final[j].transpose(2, 0, 1)),
