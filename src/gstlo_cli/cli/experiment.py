@@ -67,6 +67,13 @@ def experiment_command(
     aggregate_only: Annotated[
         bool, typer.Option(help="Only aggregate the runs already under --out.")
     ] = False,
+    generalisation: Annotated[
+        str | None,
+        typer.Option(
+            help="Fig. 9: after the runs, zero-shot success of each finished GSTLO-variant run "
+            "on 10 unseen tasks per number of subgoals, e.g. '2,3,4'."
+        ),
+    ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print only a JSON summary.")] = False,
 ) -> None:
     """Run methods x random tasks x seeds and aggregate accuracy and success curves."""
@@ -108,9 +115,26 @@ def experiment_command(
         results = _run(ex, exp, cells, workers, ray, out, quiet=as_json)
     report = ex.write_report(exp, out)
     failed = [r for r in results if r["status"] == "failed"]
+    general = None
+    if generalisation:
+        from gstlo_cli.evaluate.generalisation import generalisation as zero_shot
+        from gstlo_cli.evaluate.generalisation import markdown
+
+        try:
+            counts = [int(k) for k in generalisation.split(",") if k.strip()]
+        except ValueError:
+            fail(f"--generalisation: {generalisation!r} is not a list of numbers such as '2,3,4'")
+        if not counts or min(counts) < 1:
+            fail("--generalisation: give subgoal counts of at least 1, e.g. '2,3,4'")
+        general = zero_shot(out, counts)
     if as_json:
-        print_json({"out": str(out), "runs": results, "results": report["summary"]})
+        data = {"out": str(out), "runs": results, "results": report["summary"]}
+        if general is not None:
+            data["generalisation"] = general["table"]
+        print_json(data)
     else:
+        if general is not None:
+            console.print(markdown(general["table"]), markup=False, soft_wrap=True)
         console.print(report["markdown"], markup=False, soft_wrap=True)
         console.print(
             f"tables and plots in {out}: results.csv, results.md, results.json, "
