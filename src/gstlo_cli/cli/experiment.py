@@ -56,8 +56,8 @@ def experiment_command(
     preset: Annotated[
         str | None,
         typer.Option(
-            help="A paper figure: accuracy (Fig. 7), success (Fig. 8), ff-ablation "
-            "(Fig. 11), explore-ablation (Fig. 12)."
+            help="A paper figure: accuracy (Fig. 7), success (Fig. 8), generalisation "
+            "(Fig. 9), ff-ablation (Fig. 11), explore-ablation (Fig. 12)."
         ),
     ] = None,
     quick: Annotated[
@@ -116,6 +116,8 @@ def experiment_command(
     report = ex.write_report(exp, out)
     failed = [r for r in results if r["status"] == "failed"]
     general = None
+    if preset == "generalisation" and not generalisation:
+        generalisation = "2,3,4,5"
     if generalisation:
         from gstlo_cli.evaluate.generalisation import generalisation as zero_shot
         from gstlo_cli.evaluate.generalisation import markdown

@@ -127,6 +127,10 @@ PRESETS: dict[str, dict[str, Any]] = {
         "panels": [LETTER_9, ROOM_11, MINIHACK],
         "methods": ["gstlo", "baseline1", "baseline2"],
     },
+    "generalisation": {  # Fig. 9: zero-shot success of these runs on unseen tasks afterwards
+        "panels": [LETTER_9, ROOM_11, MINIHACK],
+        "methods": ["gstlo", "baseline1"],
+    },
     "success": {  # Fig. 8
         "panels": [LETTER_9, ROOM_11, MINIHACK],
         "methods": ["gstlo", "baseline1", "baseline2", "naive-ppo"],
