@@ -6,6 +6,9 @@ import contextlib
 import os
 import platform
 import sys
+from importlib import metadata
+
+PACKAGES = ("numpy", "torch", "gymnasium", "networkx", "lark", "nle", "minihack", "minigrid")
 
 
 def machine_info() -> dict:
@@ -15,10 +18,9 @@ def machine_info() -> dict:
         "cpu_count": os.cpu_count(),
         "python": sys.version.split()[0],
     }
-    with contextlib.suppress(OSError):
+    with contextlib.suppress(OSError, AttributeError):
         info["load_average"] = [round(x, 2) for x in os.getloadavg()]
-    for name in ("numpy", "torch", "networkx", "lark"):
-        module = sys.modules.get(name)
-        if module is not None:
-            info[name] = getattr(module, "__version__", "?")
+    for name in PACKAGES:
+        with contextlib.suppress(metadata.PackageNotFoundError):
+            info[name] = metadata.version(name)
     return info

@@ -19,36 +19,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import statistics
 import sys
 import time
 import warnings
 from collections.abc import Callable
-from importlib import metadata
+from pathlib import Path
 
 import numpy as np
 
-
-def machine_info() -> dict:
-    def version(pkg: str) -> str | None:
-        try:
-            return metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            return None
-
-    return {
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "cpu_count": os.cpu_count(),
-        "load_average_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
-        "python": sys.version.split()[0],
-        "numpy": version("numpy"),
-        "torch": version("torch"),
-        "gymnasium": version("gymnasium"),
-        "minigrid": version("minigrid"),
-    }
+sys.path.insert(0, str(Path(__file__).parent))
+from _machine import machine_info  # noqa: E402
 
 
 def timed(run: Callable[[], int], seconds: float) -> float:

@@ -22,32 +22,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import tempfile
 import time
 import warnings
-from importlib import metadata
+from pathlib import Path
 
-
-def machine_info() -> dict:
-    def version(pkg: str) -> str | None:
-        try:
-            return metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            return None
-
-    return {
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "cpu_count": os.cpu_count(),
-        "python": sys.version.split()[0],
-        "numpy": version("numpy"),
-        "torch": version("torch"),
-        "nle": version("nle"),
-        "minihack": version("minihack"),
-        "gymnasium": version("gymnasium"),
-    }
+sys.path.insert(0, str(Path(__file__).parent))
+from _machine import machine_info  # noqa: E402
 
 
 def bench_ours(layout_seed: int, steps: int, seed: int) -> dict:
