@@ -59,7 +59,7 @@ import torch
 from torch import nn
 
 from gstlo_cli.learn.buffers import Trajectory, TrajectoryBuffer
-from gstlo_cli.learn.config import ConfigError, dataclass_from_dict, dataclass_to_dict, toml_value
+from gstlo_cli.learn.config import ConfigError, ConfigFile
 from gstlo_cli.learn.exploration import PPOConfig
 from gstlo_cli.learn.grounder import MetricsHook, Observer, final_obs, success_bits
 from gstlo_cli.learn.networks import Arch, ImageEncoder
@@ -70,7 +70,7 @@ CLIP = 1e-6
 
 
 @dataclass
-class Baseline2Config:
+class Baseline2Config(ConfigFile):
     """Hyperparameters of Baseline-2 (Section V-A; CNN of Appendix E, pi_exp of Table I)."""
 
     classifier: Classifier = "softmax"
@@ -129,45 +129,6 @@ class Baseline2Config:
                 raise ConfigError(name, f"must be >= 1, got {getattr(self, name)!r}")
         if self.lr <= 0:
             raise ConfigError("lr", "must be > 0")
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclass_to_dict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> Baseline2Config:
-        if not isinstance(data, dict):
-            raise ConfigError("<root>", f"expected a table/object, got {type(data).__name__}")
-        cfg = dataclass_from_dict(cls, data, "")
-        cfg.validate()
-        return cfg
-
-    def to_toml(self) -> str:
-        return dataclass_toml(self)
-
-    @classmethod
-    def from_toml(cls, text: str) -> Baseline2Config:
-        return cls.from_dict(read_toml(text))
-
-
-def dataclass_toml(cfg: Any) -> str:
-    """TOML of a config dataclass: top-level scalars, then one ``[table]`` per nested section."""
-    data = dataclass_to_dict(cfg)
-    top = [f"{k} = {toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)]
-    parts = ["\n".join(top)]
-    for k, v in data.items():
-        if isinstance(v, dict):
-            body = "\n".join(f"{kk} = {toml_value(vv)}" for kk, vv in v.items())
-            parts.append(f"[{k}]\n{body}")
-    return "\n\n".join(parts) + "\n"
-
-
-def read_toml(text: str) -> dict[str, Any]:
-    import tomllib
-
-    try:
-        return tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError("<root>", f"not valid TOML: {exc}") from exc
 
 
 # -- the fuzzy automaton ---------------------------------------------------------------------

@@ -40,8 +40,69 @@ class ConfigError(ValueError):
         self.reason = reason
 
 
+class ConfigFile:
+    """TOML / JSON round trip and validation on load, shared by every run config
+    (``LearnerConfig`` and the baselines' configs): subclasses are dataclasses with a
+    ``validate()`` that raises ``ConfigError``; nested dataclass fields become TOML tables."""
+
+    def validate(self) -> None:
+        """Raise ``ConfigError`` for values out of range."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclass_to_dict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ConfigFile:
+        if not isinstance(data, dict):
+            raise ConfigError("<root>", f"expected a table/object, got {type(data).__name__}")
+        cfg = dataclass_from_dict(cls, data, "")
+        cfg.validate()
+        return cfg
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> ConfigFile:
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ConfigError("<root>", f"not valid JSON: {exc}") from exc
+        return cls.from_dict(data)
+
+    def to_toml(self) -> str:
+        data = self.to_dict()
+        top = [f"{k} = {toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)]
+        parts = ["\n".join(top)]
+        for k, v in data.items():
+            if isinstance(v, dict):
+                body = "\n".join(f"{kk} = {toml_value(vv)}" for kk, vv in v.items())
+                parts.append(f"[{k}]\n{body}")
+        return "\n\n".join(parts) + "\n"
+
+    @classmethod
+    def from_toml(cls, text: str) -> ConfigFile:
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError("<root>", f"not valid TOML: {exc}") from exc
+        return cls.from_dict(data)
+
+    @classmethod
+    def load(cls, path: str | Path) -> ConfigFile:
+        """Read a ``.toml`` or ``.json`` file."""
+        p = Path(path)
+        try:
+            text = p.read_text(encoding="utf-8")
+        except OSError as exc:
+            raise ConfigError("<file>", f"cannot read {p}: {exc.strerror}") from exc
+        if p.suffix.lower() == ".json":
+            return cls.from_json(text)
+        return cls.from_toml(text)
+
+
 @dataclass
-class LearnerConfig:
+class LearnerConfig(ConfigFile):
     """Hyperparameters of the GSTLO learner (Algorithm 1); defaults follow the paper."""
 
     train_every: int = 5
@@ -97,60 +158,6 @@ class LearnerConfig:
     """First-occupancy features F_theta (Appendix A, eq. 7, 8)."""
     ppo: PPOConfig = field(default_factory=PPOConfig)
     """pi_exp and recurrent PPO (Section IV-C2, Table I)."""
-
-    # -- round trip --------------------------------------------------------------------------
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclass_to_dict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> LearnerConfig:
-        if not isinstance(data, dict):
-            raise ConfigError("<root>", f"expected a table/object, got {type(data).__name__}")
-        cfg = dataclass_from_dict(cls, data, "")
-        cfg.validate()
-        return cfg
-
-    def to_json(self) -> str:
-        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
-
-    @classmethod
-    def from_json(cls, text: str) -> LearnerConfig:
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise ConfigError("<root>", f"not valid JSON: {exc}") from exc
-        return cls.from_dict(data)
-
-    def to_toml(self) -> str:
-        data = self.to_dict()
-        top = [f"{k} = {toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)]
-        parts = ["\n".join(top)]
-        for k, v in data.items():
-            if isinstance(v, dict):
-                body = "\n".join(f"{kk} = {toml_value(vv)}" for kk, vv in v.items())
-                parts.append(f"[{k}]\n{body}")
-        return "\n\n".join(parts) + "\n"
-
-    @classmethod
-    def from_toml(cls, text: str) -> LearnerConfig:
-        try:
-            data = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError("<root>", f"not valid TOML: {exc}") from exc
-        return cls.from_dict(data)
-
-    @classmethod
-    def load(cls, path: str | Path) -> LearnerConfig:
-        """Read a ``.toml`` or ``.json`` file."""
-        p = Path(path)
-        try:
-            text = p.read_text(encoding="utf-8")
-        except OSError as exc:
-            raise ConfigError("<file>", f"cannot read {p}: {exc.strerror}") from exc
-        if p.suffix.lower() == ".json":
-            return cls.from_json(text)
-        return cls.from_toml(text)
 
     # -- validation --------------------------------------------------------------------------
 

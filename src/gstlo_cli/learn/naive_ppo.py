@@ -36,14 +36,13 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.vec_env import VecEnv
 
-from gstlo_cli.learn.baseline2 import dataclass_toml, read_toml
-from gstlo_cli.learn.config import ConfigError, dataclass_from_dict, dataclass_to_dict
+from gstlo_cli.learn.config import ConfigError, ConfigFile
 from gstlo_cli.learn.grounder import MetricsHook, Observer, final_obs, success_bits
 from gstlo_cli.learn.networks import Arch, ImageEncoder
 
 
 @dataclass
-class NaivePPOConfig:
+class NaivePPOConfig(ConfigFile):
     """Hyperparameters of the naive recurrent-PPO agent (Table I; sb3-contrib names)."""
 
     steps_per_update: int = 1024
@@ -77,24 +76,6 @@ class NaivePPOConfig:
             raise ConfigError("gamma", "gamma and gae_lambda must lie in [0, 1]")
         if self.lr <= 0:
             raise ConfigError("lr", "must be > 0")
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclass_to_dict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> NaivePPOConfig:
-        if not isinstance(data, dict):
-            raise ConfigError("<root>", f"expected a table/object, got {type(data).__name__}")
-        cfg = dataclass_from_dict(cls, data, "")
-        cfg.validate()
-        return cfg
-
-    def to_toml(self) -> str:
-        return dataclass_toml(self)
-
-    @classmethod
-    def from_toml(cls, text: str) -> NaivePPOConfig:
-        return cls.from_dict(read_toml(text))
 
 
 class EncoderExtractor(BaseFeaturesExtractor):
