@@ -46,7 +46,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from gstlo_cli.learn.networks import Arch, ImageEncoder, adam
+from gstlo_cli.learn.networks import Arch, ImageEncoder, adam, generator, seeded
 from gstlo_cli.learn.representation import ObsCache, unique_rows
 
 
@@ -388,16 +388,8 @@ class RecurrentPPO:
         self.obs_shape = tuple(int(x) for x in obs_shape)
         self.n_actions = int(n_actions)
         self.device = torch.device(device)
-        self._gen = torch.Generator()
-        if seed is None:
-            self._gen.seed()
-            self.policy = self._build_policy()
-        else:
-            self._gen.manual_seed(int(seed))
-            # Seeded initialisation that leaves the caller's global torch RNG alone.
-            with torch.random.fork_rng(devices=[]):
-                torch.manual_seed(int(seed))
-                self.policy = self._build_policy()
+        self._gen = generator(seed)
+        self.policy = seeded(self._build_policy, seed)
         self.optimizer = adam(self.policy.parameters(), config.lr, self.device, config.adam_eps)
         self.store = RolloutStore()
         self.n_updates = 0

@@ -53,7 +53,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from gstlo_cli.learn.networks import Arch, ImageEncoder, adam, mlp
+from gstlo_cli.learn.networks import Arch, ImageEncoder, adam, generator, mlp, seeded
 from gstlo_cli.learn.representation import ObsCache, unique_rows
 
 Indicator = Literal["next", "current"]
@@ -150,16 +150,8 @@ class FirstOccupancy:
         self.obs_shape = tuple(int(x) for x in obs_shape)
         self.n_actions = int(n_actions)
         self.device = torch.device(device)
-        self._gen = torch.Generator()
-        if seed is None:
-            self._gen.seed()
-            self.net = self._build_net()
-        else:
-            self._gen.manual_seed(int(seed))
-            # Seeded initialisation that leaves the caller's global torch RNG alone.
-            with torch.random.fork_rng(devices=[]):
-                torch.manual_seed(int(seed))
-                self.net = self._build_net()
+        self._gen = generator(seed)
+        self.net = seeded(self._build_net, seed)
         self.target_net = copy.deepcopy(self.net)
         self.target_net.requires_grad_(False)
         self.optimizer = adam(self.net.parameters(), config.lr, self.device)

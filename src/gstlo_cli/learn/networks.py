@@ -103,3 +103,23 @@ def adam(
     small operations per tensor."""
     fused = torch.device(device).type in ("cpu", "cuda")
     return torch.optim.Adam(params, lr=lr, eps=eps, fused=fused or None)
+
+
+def seeded(build, seed: int | None):
+    """``build()`` with torch seeded by ``seed``, leaving the caller's global torch RNG alone
+    (with ``seed=None``: ``build()`` on the global RNG)."""
+    if seed is None:
+        return build()
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(int(seed))
+        return build()
+
+
+def generator(seed: int | None) -> torch.Generator:
+    """A torch Generator seeded by ``seed`` (from entropy when None)."""
+    gen = torch.Generator()
+    if seed is None:
+        gen.seed()
+    else:
+        gen.manual_seed(int(seed))
+    return gen

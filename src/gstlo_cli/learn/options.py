@@ -30,7 +30,7 @@ import torch
 from torch import nn
 
 from gstlo_cli.learn.first_occupancy import FFConfig
-from gstlo_cli.learn.networks import ImageEncoder, mlp
+from gstlo_cli.learn.networks import ImageEncoder, mlp, seeded
 
 
 class OptionNet(nn.Module):
@@ -77,9 +77,10 @@ class SubgoalOptions:
     def _ensure(self, n: int) -> None:
         while len(self.nets) < n:
             d = len(self.nets)
-            with torch.random.fork_rng(devices=[]):
-                torch.manual_seed(self.seed * 1000 + d)
-                net = OptionNet(self.obs_shape, self.n_actions, self.config).to(self.device)
+            net = seeded(
+                lambda: OptionNet(self.obs_shape, self.n_actions, self.config).to(self.device),
+                self.seed * 1000 + d,
+            )
             target = copy.deepcopy(net)
             target.requires_grad_(False)
             self.nets.append(net)
