@@ -30,6 +30,20 @@ OBS_MODES = ("grid", "pixels")
 DEFAULT_CELL_PX = 8
 
 
+#: The keyword options of Letter World and Room.
+GRID_OPTIONS = (
+    "size",
+    "letters",
+    "symbols",
+    "obs",
+    "cell_px",
+    "noise",
+    "layout_seed",
+    "max_steps",
+    "render_mode",
+)
+
+
 def reject_unknown(unknown: dict[str, Any], known: Sequence[str]) -> None:
     if unknown:
         name = sorted(unknown)[0]

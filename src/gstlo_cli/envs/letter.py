@@ -34,6 +34,7 @@ from gstlo_cli.envs import render
 from gstlo_cli.envs.errors import EnvOptionError
 from gstlo_cli.envs.grid_core import GridMap
 from gstlo_cli.envs.grid_env import (
+    GRID_OPTIONS,
     GridEnv,
     check_int,
     check_noise,
@@ -43,17 +44,7 @@ from gstlo_cli.envs.grid_env import (
 )
 from gstlo_cli.envs.render import FLOOR, LETTER
 
-OPTIONS = (
-    "size",
-    "letters",
-    "symbols",
-    "obs",
-    "cell_px",
-    "noise",
-    "layout_seed",
-    "max_steps",
-    "render_mode",
-)
+OPTIONS = GRID_OPTIONS
 MAX_LAYOUT_TRIES = 1000
 
 

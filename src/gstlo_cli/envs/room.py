@@ -34,6 +34,7 @@ from gstlo_cli.envs import render
 from gstlo_cli.envs.errors import EnvOptionError
 from gstlo_cli.envs.grid_core import GridMap, GridTables
 from gstlo_cli.envs.grid_env import (
+    GRID_OPTIONS,
     GridEnv,
     check_int,
     check_noise,
@@ -43,17 +44,7 @@ from gstlo_cli.envs.grid_env import (
 )
 from gstlo_cli.envs.render import FLOOR, KEY, LETTER, LOCK, WALL
 
-OPTIONS = (
-    "size",
-    "letters",
-    "symbols",
-    "obs",
-    "cell_px",
-    "noise",
-    "layout_seed",
-    "max_steps",
-    "render_mode",
-)
+OPTIONS = GRID_OPTIONS
 ROOM_NAMES = ("top-left room", "top-right room", "bottom-left room", "bottom-right room")
 CORRIDOR_NAMES = ("top corridor", "bottom corridor", "left corridor", "right corridor")
 MAX_LAYOUT_TRIES = 1000
