@@ -156,3 +156,130 @@ def _walk(f):
     from gstlo_cli.tl.syntax import walk
 
     return walk(f)
+
+
+# --- the lean LALR driver and the direct graph construction (speed work of issue 2) ---------
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+from hypothesis.extra.lark import from_lark  # noqa: E402
+from lark import Lark  # noqa: E402
+
+from gstlo_cli.tl.syntax import _fast_parser, grammar_text, walk  # noqa: E402
+
+_texts = from_lark(
+    Lark(grammar_text(), parser="lalr"),
+    explicit={
+        "SYMBOL": st.sampled_from(["a", "b", "c", "d1", "e_x"]),
+        "WS": st.sampled_from([" ", "\t", "\n ", "  \n\n", "\r\n"]),
+    },
+)
+
+
+def _shape(formula):
+    return [(type(n).__name__, n.span, n.depth) for n in walk(formula)]
+
+
+@settings(max_examples=120, deadline=None)
+@given(_texts)
+def test_fast_driver_and_graph_match_lark_and_the_reference(text):
+    # one generated text serves both checks: generating from the grammar is the slow part
+    fast = _fast_parser().parse(text)
+    lark = parse(text, lark_only=True)
+    assert fast is not None
+    assert fast == lark
+    assert _shape(fast) == _shape(lark)
+    if fsm_size_ok(fast):
+        got = compile_fsm(fast)
+        assert _layout(got) == _layout(_reference_fsm(fast))
+        # the graph is an ordinary DiGraph: editing it keeps successors and predecessors in step
+        got.add_edge("v0", "vT", note=1)
+        assert got.pred["vT"]["v0"] is got.succ["v0"]["vT"]
+        got.remove_node("v0")
+        assert all("v0" not in got.pred[n] for n in got)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.text(alphabet="ab;|&()∧∨ \nA1_", max_size=14))
+def test_fast_driver_accepts_only_what_lark_accepts(text):
+    fast = _fast_parser().parse(text)
+    try:
+        lark = parse(text, lark_only=True)
+    except FormulaSyntaxError:
+        assert fast is None
+    else:
+        assert fast is None or (fast == lark and _shape(fast) == _shape(lark))
+
+
+@pytest.mark.parametrize("text", ["a;", "(a|b", "a;;b", "A;b", "a b", "a;(b|)", ")", "a)"])
+def test_errors_are_lark_errors_whichever_path_runs(text):
+    assert _fast_parser().parse(text) is None
+    with pytest.raises(FormulaSyntaxError) as fast:
+        parse(text)
+    with pytest.raises(FormulaSyntaxError) as lark:
+        parse(text, lark_only=True)
+    assert str(fast.value) == str(lark.value)
+
+
+def _reference_fsm(formula) -> nx.DiGraph:
+    """The FSM built node by node with networkx's public API (the definition, slowly)."""
+    graph = nx.DiGraph(initial="v0", accepting="vT", formula=str(formula))
+    graph.add_node("v0")
+    count = [0]
+
+    def build(node):
+        if isinstance(node, Symbol):
+            count[0] += 1
+            name = f"v{count[0]}"
+            graph.add_node(name, symbol=node.name)
+            return [name], [name]
+        if isinstance(node, Then):
+            entries, exits = build(node.parts[0])
+            for part in node.parts[1:]:
+                part_entries, part_exits = build(part)
+                graph.add_edges_from((u, w) for u in exits for w in part_entries)
+                exits = part_exits
+            return entries, exits
+        if isinstance(node, Or):
+            pairs = [build(p) for p in node.parts]
+            return [n for e, _ in pairs for n in e], [n for _, x in pairs for n in x]
+        k = len(node.parts)
+        exits_of = {0: []}
+        entries = []
+        for subset in sorted(range(2**k - 1), key=lambda s: (bin(s).count("1"), s)):
+            for i in range(k):
+                if subset >> i & 1:
+                    continue
+                part_entries, part_exits = build(node.parts[i])
+                if subset == 0:
+                    entries += part_entries
+                else:
+                    graph.add_edges_from((u, w) for u in exits_of[subset] for w in part_entries)
+                exits_of.setdefault(subset | 1 << i, []).extend(part_exits)
+        return entries, exits_of[2**k - 1]
+
+    entries, exits = build(formula)
+    graph.add_edges_from(("v0", w) for w in entries)
+    graph.add_node("vT")
+    graph.add_edges_from((u, "vT") for u in exits)
+    return graph
+
+
+def _layout(graph):
+    return (
+        list(graph.nodes(data=True)),
+        list(graph.edges(data=True)),
+        {n: list(graph.predecessors(n)) for n in graph},
+        dict(graph.graph),
+    )
+
+
+def fsm_size_ok(formula) -> bool:
+    from gstlo_cli.tl import fsm_size
+
+    return fsm_size(formula) <= 400
+
+
+def test_sampled_7_subgoal_formulas_compile_to_the_reference_graph():
+    for task in sample_tasks("abcdefg", 200, 7, seed=5):
+        assert _layout(compile_fsm(task)) == _layout(_reference_fsm(task))

@@ -14,6 +14,7 @@ embedded (RSG, Luo et al.). The paper's binary ``p & q`` is the two-operand case
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import networkx as nx
 
@@ -32,13 +33,14 @@ class FormulaTooLargeError(ValueError):
 
 def fsm_size(formula: Formula) -> int:
     """Number of subgoal nodes :func:`compile_fsm` would create (exact, without building)."""
-    if isinstance(formula, Symbol):
+    kind = type(formula)
+    if kind is Symbol:
         return 1
     assert isinstance(formula, _Nary)
-    sizes = [fsm_size(p) for p in formula.parts]
-    if isinstance(formula, And):
-        return sum(sizes) * 2 ** (len(sizes) - 1)
-    return sum(sizes)
+    total = 0
+    for part in formula.parts:
+        total += 1 if type(part) is Symbol else fsm_size(part)
+    return total << (len(formula.parts) - 1) if kind is And else total
 
 
 def compile_fsm(formula_or_text: Formula | str) -> nx.DiGraph:
@@ -50,58 +52,121 @@ def compile_fsm(formula_or_text: Formula | str) -> nx.DiGraph:
             f"the FSM of this formula would have {size} nodes (limit {MAX_FSM_NODES}); "
             "an n-ary '&' of k operands copies each operand 2^(k-1) times"
         )
-    # Nodes and edges are collected in lists and handed to networkx once: adding them one at a
-    # time costs more than the whole compilation.
-    nodes: list[tuple[str, dict]] = [(INITIAL, {})]
-    edges: list[tuple[str, str]] = []
-    counter = iter(range(1, size + 1))
+    # Subgoal nodes are numbered 1..size in creation order (node "v<i>"); edges are collected as
+    # index pairs, and the graph's dicts are filled once at the end (see _graph_of).
+    symbols: list[str] = []
+    edges: list[tuple[int, int]] = []
 
-    def connect(sources: list[str], targets: list[str]) -> None:
-        edges.extend((u, w) for u in sources for w in targets)
-
-    def build(node: Formula) -> tuple[list[str], list[str]]:
-        if isinstance(node, Symbol):
-            name = f"v{next(counter)}"
-            nodes.append((name, {"symbol": node.name}))
-            return [name], [name]
-        if isinstance(node, Then):
-            entries, exits = build(node.parts[0])
-            for part in node.parts[1:]:
-                part_entries, part_exits = build(part)
-                connect(exits, part_entries)
+    def build(node: Formula) -> tuple[list[int], list[int]]:
+        # Symbol parts are handled in place (no call): they are half of all nodes.
+        kind = type(node)
+        if kind is Symbol:
+            symbols.append(node.name)
+            index = [len(symbols)]
+            return index, index
+        parts = node.parts
+        if kind is Then:
+            entries = exits = None
+            for part in parts:
+                if type(part) is Symbol:
+                    symbols.append(part.name)
+                    part_entries = part_exits = [len(symbols)]
+                else:
+                    part_entries, part_exits = build(part)
+                if entries is None:
+                    entries = part_entries
+                else:
+                    edges.extend([(u, w) for u in exits for w in part_entries])
                 exits = part_exits
             return entries, exits
-        if isinstance(node, Or):
+        if kind is Or:
             entries, exits = [], []
-            for part in node.parts:
-                part_entries, part_exits = build(part)
-                entries += part_entries
-                exits += part_exits
+            for part in parts:
+                if type(part) is Symbol:
+                    symbols.append(part.name)
+                    entries.append(len(symbols))
+                    exits.append(len(symbols))
+                else:
+                    part_entries, part_exits = build(part)
+                    entries += part_entries
+                    exits += part_exits
             return entries, exits
-        assert isinstance(node, And)
-        k = len(node.parts)
+        assert kind is And
+        k = len(parts)
         # state_exits[S]: the nodes a run can be in right after completing the subset S
-        state_exits: dict[int, list[str]] = {0: []}
+        state_exits: dict[int, list[int]] = {0: []}
         entries = []
-        for subset in sorted(range(2**k - 1), key=lambda s: (s.bit_count(), s)):
+        for subset in _subsets_by_size(k):
+            sources = state_exits[subset]
             for i in range(k):
                 if subset >> i & 1:
                     continue
-                part_entries, part_exits = build(node.parts[i])
+                part = parts[i]
+                if type(part) is Symbol:
+                    symbols.append(part.name)
+                    part_entries = part_exits = [len(symbols)]
+                else:
+                    part_entries, part_exits = build(part)
                 if subset == 0:
                     entries += part_entries
                 else:
-                    connect(state_exits[subset], part_entries)
-                state_exits.setdefault(subset | 1 << i, []).extend(part_exits)
+                    edges.extend([(u, w) for u in sources for w in part_entries])
+                done = subset | 1 << i
+                if done in state_exits:
+                    state_exits[done] += part_exits
+                else:
+                    state_exits[done] = list(part_exits)
         return entries, state_exits[2**k - 1]
 
     entries, exits = build(formula)
-    connect([INITIAL], entries)
-    nodes.append((ACCEPTING, {}))
-    connect(exits, [ACCEPTING])
-    graph = nx.DiGraph(initial=INITIAL, accepting=ACCEPTING, formula=str(formula))
-    graph.add_nodes_from(nodes)
-    graph.add_edges_from(edges)
+    last = len(symbols) + 1
+    edges.extend([(0, w) for w in entries])
+    edges.extend([(u, last) for u in exits])
+    return _graph_of(symbols, edges, str(formula))
+
+
+@lru_cache(maxsize=64)
+def _subsets_by_size(k: int) -> tuple[int, ...]:
+    """The proper subsets of k operands (bit masks), smaller subsets first."""
+    return tuple(sorted(range(2**k - 1), key=lambda s: (s.bit_count(), s)))
+
+
+_NAMES = ["v0"]
+
+
+def _node_names(count: int) -> list[str]:
+    """["v0", "v1", ..., "v<count-1>"] (the names are made once and reused)."""
+    if len(_NAMES) < count:
+        _NAMES.extend(f"v{i}" for i in range(len(_NAMES), count))
+    return _NAMES[:count]
+
+
+def _graph_of(symbols: list[str], edges: list[tuple[int, int]], text: str) -> nx.DiGraph:
+    """The DiGraph of nodes v0, v1..vN (with their symbols), vT, and index-pair edges.
+
+    networkx's ``add_nodes_from``/``add_edges_from`` cost more than the whole compilation (about
+    2 us per node or edge). This fills the graph's node, successor and predecessor dicts directly,
+    the way the DiGraph data descriptors allow (``_succ``/``_adj`` and ``_pred`` are set
+    together and share each edge's data dict); the node and edge order is the insertion order
+    that ``add_*_from`` would give.
+    """
+    names = _node_names(len(symbols) + 1)
+    names.append(ACCEPTING)
+    node = {INITIAL: {}}
+    for name, symbol in zip(names[1:-1], symbols, strict=True):
+        node[name] = {"symbol": symbol}
+    node[ACCEPTING] = {}
+    succ = {name: {} for name in names}
+    pred = {name: {} for name in names}
+    for u, w in edges:
+        data = {}
+        source, target = names[u], names[w]
+        succ[source][target] = data
+        pred[target][source] = data
+    graph = nx.DiGraph(initial=INITIAL, accepting=ACCEPTING, formula=text)
+    graph._node = node
+    graph._adj = succ  # also sets graph._succ
+    graph._pred = pred
     return graph
 
 

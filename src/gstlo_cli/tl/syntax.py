@@ -89,15 +89,18 @@ class And(_Nary):
 
 def to_text(formula: Formula) -> str:
     """Text that parses back to an equal formula, with the fewest parentheses needed."""
-    if isinstance(formula, Symbol):
+    if type(formula) is Symbol:
         return formula.name
     assert isinstance(formula, _Nary)
+    precedence = formula.precedence
     pieces = []
     for part in formula.parts:
-        text = to_text(part)
-        if isinstance(part, _Nary) and part.precedence <= formula.precedence:
-            text = f"({text})"
-        pieces.append(text)
+        if type(part) is Symbol:
+            pieces.append(part.name)
+        elif part.precedence <= precedence:
+            pieces.append(f"({to_text(part)})")
+        else:
+            pieces.append(to_text(part))
     return formula.operator.join(pieces)
 
 
@@ -245,22 +248,37 @@ def _parser() -> Lark:
     )
 
 
+@lru_cache(maxsize=1)
+def _fast_parser():
+    from gstlo_cli.tl._lalr import FastParser
+
+    return FastParser(_parser())
+
+
 def _position_of_end(text: str) -> tuple[int, int]:
     lines = text.split("\n")
     return len(lines), len(lines[-1]) + 1
 
 
-def parse(text: str) -> Formula:
-    """Parse ``text`` into a :class:`Formula`; raise :class:`FormulaSyntaxError` when it fails."""
+def parse(text: str, *, lark_only: bool = False) -> Formula:
+    """Parse ``text`` into a :class:`Formula`; raise :class:`FormulaSyntaxError` when it fails.
+
+    ``lark_only`` skips the lean LALR driver of :mod:`gstlo_cli.tl._lalr` and runs Lark's own
+    parse loop (the tests compare the two).
+    """
     if not isinstance(text, str):
         raise TypeError(f"parse() takes a string, not {type(text).__name__}")
     if not text.strip():
         line, column = _position_of_end(text)
         raise FormulaSyntaxError("empty formula", text, line, column, ("a symbol", "'('"))
-    try:
-        tree = _parser().parse(text)
-    except UnexpectedInput as exc:
-        raise _syntax_error(exc, text) from None
+    # The lean driver over Lark's table does the common case; Lark itself parses (and reports)
+    # whatever the driver does not accept, so errors always come from Lark.
+    tree = _fast_parser().parse(text) if lark_only is False else None
+    if tree is None:
+        try:
+            tree = _parser().parse(text)
+        except UnexpectedInput as exc:
+            raise _syntax_error(exc, text) from None
     if tree.depth > MAX_DEPTH:
         span = tree.span or Span(1, 1, 1, 1, 0, 0)
         raise FormulaSyntaxError(
