@@ -139,6 +139,30 @@ def test_completing_child_only_where_a_word_ends():
     assert d.next == []
 
 
+def test_a_branch_that_completes_at_once_joins_a_continuing_one():
+    # (a;b)|c from v0, most successes through c: a alone is passed on too few positives and c
+    # alone ends too few, so the mixed set {a, c} is next.
+    via_c = [[0, 4, C], [0, 5, 6, C], [0, 7, C], [0, 4, 4, C], [0, 6, C], [0, 5, C]]
+    via_a = [[0, A, 4, B], [0, 5, A, 6, B], [0, A, B]]
+    d = decide(via_c + via_a, cands=(A, B, C))
+    assert sorted([A, B, C][j] for j in d.next) == [A, C] and d.completing
+    # without completion at this depth (the words of a;b), nothing is next: c cannot end it
+    d = decide(via_c + via_a, cands=(A, B, C), completing_allowed=False)
+    assert d.next == []
+
+
+def test_a_minority_branch_that_completes_is_kept():
+    # (a;b)|c from v0, most successes through a: {a} covers >= 90 %, and the few that end on c
+    # at once are added.
+    via_a = [[0, A, 4, B], [0, 5, A, 6, B], [0, A, B], [0, 6, A, 7, B]] * 5
+    via_c = [[0, 4, C], [0, 5, C]]
+    d = decide(via_a + via_c, cands=(A, B, C))
+    assert sorted([A, B, C][j] for j in d.next) == [A, C] and d.completing
+    # a single such trajectory is not enough evidence
+    d = decide(via_a + via_c[:1], cands=(A, B, C))
+    assert [[A, B, C][j] for j in d.next] == [A] and not d.completing
+
+
 def test_importance_rule_takes_every_candidate():
     d = next_states(onehot([A, B]), [onehot([0, A, B])], 0.9, cfg(next_rule="importance"))
     assert d.next == [0, 1]

@@ -98,3 +98,53 @@ def test_trajectory_agreement_ranks_the_true_labeling_first():
 def test_grounding_accuracy_counts_discovered_symbols():
     assert grounding_accuracy(["a", "b", "c"], [{"a"}, {"c"}, set()]) == 2 / 3
     assert grounding_accuracy(["a"], []) == 0.0
+
+
+def test_completion_through_another_branch_is_part_of_the_story():
+    # (a;b)|c: after a, a run may still complete on c. The learner's tree for it (as rebuilt in
+    # a real run): v0 -> {s0, s1}; s0 a leaf; s1 -> {s2 (leaf), s0 (leaf)}. Only a = s1,
+    # b = s2, c = s0 fits.
+    rebuilt = tree(
+        [("v0", "n1s0"), ("v0", "n2s1"), ("n2s1", "n3s2"), ("n2s1", "n4s0")],
+        ["n1s0", "n3s2", "n4s0"],
+    )
+    m = match([rebuilt], [compile_fsm("(a;b)|c")])
+    assert m.labelings == [{0: "c", 1: "a", 2: "b"}]
+    assert m.exact and m.complete
+    # without the c child under a, the tree is still a fitting (exact) reading: the task
+    # language's own next symbol b is there
+    rebuilt = tree([("v0", "n1s0"), ("v0", "n2s1"), ("n2s1", "n3s2")], ["n1s0", "n3s2"])
+    assert match([rebuilt], [compile_fsm("(a;b)|c")]).labelings == [{0: "c", 1: "a", 2: "b"}]
+
+
+def test_a_subgoal_that_does_not_help_is_not_a_child():
+    from gstlo_cli.ground.matching import END, _Task
+
+    task = _Task(compile_fsm("(a|c)&b"))
+    assert task.following(()) == {"a", "b", "c"}
+    assert task.following(("a",)) == {"b"}  # c after a completes nothing b would not
+    assert task.following(("a", "b")) == {END}
+    assert task.following(("b",)) == {"a", "c"}
+    task = _Task(compile_fsm("(a;b)|(c;d)"))
+    assert task.following(("a",)) == {"b", "c"}
+    assert task.following(("a", "c")) == {"b", "d"}
+    assert not task.is_prefix(("b",))
+
+
+def test_word_monitor_agrees_with_the_trace_monitor():
+    import random
+
+    from gstlo_cli.ground.matching import _Task
+    from gstlo_cli.tl import first_completion
+    from gstlo_cli.tl.sampler import sample_tasks
+
+    rng = random.Random(0)
+    for formula in sample_tasks("abcd", 40, 4, seed=2):
+        fsm = compile_fsm(formula)
+        task = _Task(fsm)
+        for _ in range(30):
+            word = [rng.choice("abcd") for _ in range(rng.randint(1, 8))]
+            word = tuple(x for i, x in enumerate(word) if i == 0 or x != word[i - 1])
+            trace = [[]] + [[x] for x in word]
+            at = first_completion(fsm, trace)
+            assert task.run(word)[1] == (None if at is None else at - 1)

@@ -6,14 +6,17 @@ into the shared ordered set of important states ``S_I``. A *labeling* is a one-t
 task's FSM (the paper's "structurally the same", Fig. 5), judged on languages, not graphs (the
 rebuilt FSM is a tree, the compiled one may share nodes):
 
-- every path v0 -> node, read as symbols, is a prefix of a word of the task language;
-- every path joined to ``vT`` is a whole word;
-- every node that is fully discovered (expanded, out of the frontier) has as children exactly
-  the symbols that may come next after its prefix (and is joined to ``vT`` iff its prefix is a
-  whole word). With ``exact_children=False`` children need only be a subset: a weaker reading
-  used when no labeling fits exactly, and reported as such;
-- when a rebuilt FSM is complete (empty frontier), its language equals the task language (in
-  the weaker reading: is contained in it; leaves already have to be whole words).
+- every path v0 -> node, read as symbols, is a node of the task's tree of *observable
+  completions* (see ``_Task``): the task language's words, and the completions through another
+  branch that exploration also records (in ``(a;b)|c``, a run that met ``a`` first may complete
+  on ``c``, so the node of ``a`` may have the children ``b`` and ``c``);
+- every path joined to ``vT`` is a word that completes the task exactly at its end;
+- every node that is fully discovered (expanded, out of the frontier) has children that may
+  come next after its path, and (exact reading) at least the symbols the task language has next
+  there (and is joined to ``vT`` iff its path completes the task). With
+  ``exact_children=False`` only the upper bound is asked: a weaker reading used when no
+  labeling fits exactly, and reported as such. Checked at every node, the exact reading makes a
+  complete rebuilt FSM (empty frontier) hold every word of the task language.
 
 Task languages are taken without their unsatisfiable words (a symbol twice in a row): no trace
 can ever show them, so exploration can never rebuild them.
@@ -46,20 +49,125 @@ class _Node:
     expanded: bool  # fully discovered: out of the frontier
 
 
-@dataclass(frozen=True)
 class _Task:
-    words: frozenset[tuple[str, ...]]
-    prefixes: frozenset[tuple[str, ...]]
-    following: Mapping[tuple[str, ...], frozenset]  # prefix -> next symbols (END for a word)
+    """What a rebuilt FSM may show of one task: the tree of *observable completions*.
+
+    Exploration records, after each node's path, the first important states that successful
+    runs meet, until the task completes. Besides the words of the task language, that includes
+    completions through another branch after a subgoal that did not help: in ``(a;b)|c`` a run
+    that met ``a`` first may still complete on ``c``, so the node of ``a`` has children ``b``
+    and ``c``. Precisely, ``x`` may follow a path ``P`` (not yet complete) when some completion
+    ``P x v`` needs every one of its letters after ``P``: removing any of them from ``x v``
+    leaves a word that never completes. Words are sequences of one-symbol states (what a
+    rebuilt path means), run through the task's monitor.
+
+    The exact reading asks each fully discovered node for at least the task language's next
+    symbols (where its path is a prefix of a task word) and at most the observable ones; the
+    weaker reading only for at most the observable ones.
+    """
+
+    def __init__(self, fsm: nx.DiGraph) -> None:
+        self.fsm = fsm
+        self.symbols = symbols_of(fsm)
+        start, self._end = initial_node(fsm), accepting_node(fsm)
+        self._symbol = {n: d.get("symbol") for n, d in fsm.nodes(data=True)}
+        self._succ = {n: tuple(fsm.successors(n)) for n in fsm}
+        self._start = frozenset(self._succ[start])
+        words = frozenset(language(fsm, satisfiable_only=True))
+        minimal: dict[tuple[str, ...], set] = {}
+        for word in words:
+            for i in range(len(word) + 1):
+                minimal.setdefault(word[:i], set()).add(word[i] if i < len(word) else END)
+        self.words = words
+        self.minimal_following = {k: frozenset(v) for k, v in minimal.items()}
+        self._runs: dict[tuple[str, ...], tuple[frozenset, int | None]] = {(): (self._start, None)}
+        self._following: dict[tuple[str, ...], frozenset] = {}
+        self._member: dict[tuple[str, ...], bool] = {(): True}
+
+    # -- the word-level monitor (one-symbol states; empty states between them change nothing)
+
+    def _step(self, armed: frozenset, x: str) -> tuple[frozenset, bool]:
+        reached = [w for w in armed if self._symbol[w] == x]
+        if not reached:
+            return armed, False
+        pred = {p for w in reached for p in self._succ[w]}
+        done = self._end in pred
+        return armed | {p for p in pred if self._symbol[p] != x}, done
+
+    def run(self, word: tuple[str, ...]) -> tuple[frozenset, int | None]:
+        """(armed nodes after ``word``, 1-based letter at which it first completes or None)."""
+        got = self._runs.get(word)
+        if got is None:
+            armed, done_at = self.run(word[:-1])
+            if done_at is None:
+                armed, done = self._step(armed, word[-1])
+                done_at = len(word) if done else None
+            got = (armed, done_at)
+            if len(self._runs) < 200_000:
+                self._runs[word] = got
+        return got
+
+    def _completes(self, word: tuple[str, ...]) -> bool:
+        armed = self._start
+        for x in word:
+            armed, done = self._step(armed, x)
+            if done:
+                return True
+        return False
+
+    def _needed(self, prefix: tuple[str, ...], rest: tuple[str, ...]) -> bool:
+        """Every letter of ``rest`` is needed for ``prefix + rest`` to complete."""
+        return not any(self._completes(prefix + rest[:i] + rest[i + 1 :]) for i in range(len(rest)))
+
+    def _extends(self, prefix: tuple[str, ...], rest: tuple[str, ...]) -> bool:
+        """Some completion ``prefix + rest + v`` needs every letter after ``prefix``."""
+        word = prefix + rest
+        armed, done_at = self.run(word)
+        if done_at is not None:
+            return done_at == len(word) and self._needed(prefix, rest)
+        for y in self.symbols:
+            if y == word[-1]:
+                continue
+            after, done = self._step(armed, y)
+            if (done or after != armed) and self._extends(prefix, (*rest, y)):
+                return True
+        return False
+
+    # -- what the matching asks
+
+    def following(self, prefix: tuple[str, ...]) -> frozenset:
+        """The symbols that may come next after ``prefix`` (``END`` when it completes)."""
+        got = self._following.get(prefix)
+        if got is None:
+            armed, done_at = self.run(prefix)
+            if done_at is not None:
+                got = frozenset([END]) if done_at == len(prefix) else frozenset()
+            else:
+                nxt = set()
+                for x in self.symbols:
+                    if prefix and x == prefix[-1]:
+                        continue
+                    after, done = self._step(armed, x)
+                    if (done or after != armed) and self._extends(prefix, (x,)):
+                        nxt.add(x)
+                got = frozenset(nxt)
+            self._following[prefix] = got
+        return got
+
+    def is_prefix(self, path: tuple[str, ...]) -> bool:
+        """``path`` is a node of the tree of observable completions."""
+        got = self._member.get(path)
+        if got is None:
+            got = self.is_prefix(path[:-1]) and path[-1] in self.following(path[:-1])
+            self._member[path] = got
+        return got
+
+    def is_word(self, path: tuple[str, ...]) -> bool:
+        return self.is_prefix(path) and self.run(path)[1] == len(path)
 
 
 def _task_view(fsm: nx.DiGraph) -> _Task:
-    words = frozenset(language(fsm, satisfiable_only=True))
-    following: dict[tuple[str, ...], set] = {}
-    for word in words:
-        for i in range(len(word) + 1):
-            following.setdefault(word[:i], set()).add(word[i] if i < len(word) else END)
-    return _Task(words, frozenset(following), {k: frozenset(v) for k, v in following.items()})
+    return _Task(fsm)
 
 
 def _tree_view(graph: nx.DiGraph, frontier: Collection[str]) -> list[_Node]:
@@ -175,34 +283,27 @@ def match(
                     states.append(s)
 
     def ok(assign: dict[int, str], final: bool) -> bool:
-        for task, tree, (graph, frontier) in zip(views, trees, rebuilt, strict=True):
+        for task, tree in zip(views, trees, strict=True):
             for node in tree:
                 if not all(s in assign for s in node.path):
                     continue
                 prefix = tuple(assign[s] for s in node.path)
-                if prefix not in task.prefixes:
+                if not task.is_prefix(prefix):
                     return False
-                if node.accepting and prefix not in task.words:
+                if node.accepting and not task.is_word(prefix):
                     return False
                 if node.expanded and all(s in assign for s in node.children):
                     after = {assign[s] for s in node.children}
                     if node.accepting:
                         after.add(END)
-                    allowed = task.following[prefix]
-                    if exact_children and after != allowed:
+                    if not after <= task.following(prefix):
                         return False
-                    if not after <= allowed:
+                    # Exact: at least what the task language has next, and something at all.
+                    # With every node checked so, a complete tree holds every task word.
+                    if exact_children and (
+                        not after or not task.minimal_following.get(prefix, frozenset()) <= after
+                    ):
                         return False
-            if (
-                final
-                and not frontier
-                and not any(d.get("frontier") for _, d in graph.nodes(data=True))
-            ):
-                rebuilt_words = {
-                    tuple(assign[s] for s in node.path) for node in tree if node.accepting
-                }
-                if exact_children and rebuilt_words != set(task.words):
-                    return False
         return True
 
     found: list[dict[int, str]] = []

@@ -17,9 +17,13 @@ Decisions (the paper is silent or the probe of DESIGN.md section 5 showed a need
   ``"cover"`` (default): a minimal set of candidates such that (at least ``coverage`` of) the
   positive trajectories visit one of them before their final state; among equally small sets,
   the one that tends to come first (it occurs before the competitor's last visit most often).
-  Only when no candidate occurs before the end does a candidate that *is* the final state (the
-  subgoal that completes the task) become next, and only where the task's word lengths allow a
-  completion at that depth. ``"importance"``: every candidate is next (the paper's literal rule).
+  A candidate that *is* the final state (the subgoal that completes the task) becomes next only
+  where the task's word lengths allow a completion at that depth. When no continuing cover
+  exists, a minimal set of candidates each passed on the way *or* ending the task must reach
+  ``coverage`` of the positives (the mixed {a, c} of (a;b)|c); among equally small sets, the
+  one the runs meet first. Either way, a candidate that ends at least two of the positives the
+  chosen set misses is added (the minority branch c of (a;b)|c when most successes go via a).
+  ``"importance"``: every candidate is next (the paper's literal rule).
 - ``gamma`` (default 0.99): the paper gives none for eq. 5.
 """
 
@@ -238,7 +242,7 @@ class NextDecision:
     next: list[int]
     """Positions (into the candidate list) judged next to the working node."""
     completing: bool
-    """True when they were chosen because they complete the task (final states)."""
+    """True when some of them were chosen because they complete the task (final states)."""
     coverage: float
     """Fraction of positive trajectories the chosen set reaches."""
 
@@ -283,6 +287,7 @@ def next_states(
             first[i, any_hit] = f[any_hit] + 1
             last[i, any_hit] = lst[any_hit] + 1
     present = np.isfinite(first)
+    ends_here = at_end if completing_allowed else np.zeros_like(at_end)
     if continuing_allowed:
         for k in range(1, min(config.max_cover_size, n_c) + 1):
             covers = []
@@ -291,14 +296,56 @@ def next_states(
                 if cov >= config.coverage:
                     covers.append((s, float(cov)))
             if covers:
-                best = _earliest(covers, first, last)
-                return NextDecision(list(best[0]), False, best[1])
+                best, cov = _earliest(covers, first, last)
+                return _with_completing_rest(list(best), present | ends_here, ends_here, cov)
     if completing_allowed:
-        share = at_end.mean(axis=0)
-        ends = [j for j in range(n_c) if share[j] > 0]
-        if ends and at_end[:, ends].any(axis=1).mean() >= config.coverage:
-            return NextDecision(ends, True, float(at_end[:, ends].any(axis=1).mean()))
+        # A candidate reaches a positive where it is passed on the way (when more subgoals may
+        # follow at this depth) or where it ends the task: c of (a;b)|c ends the task, a is
+        # passed on the way to b, and neither kind alone may reach enough of the positives.
+        end_time = np.array([len(z) - 1 for z in trajectories], dtype=float)[:, None]
+        reach = np.where(at_end, end_time, np.inf)
+        if continuing_allowed:
+            reach = np.minimum(reach, first)
+        reached = np.isfinite(reach)
+        for k in range(1, min(config.max_cover_size, n_c) + 1):
+            covers = []
+            for s in itertools.combinations(range(n_c), k):
+                hit = reached[:, list(s)].any(axis=1)
+                cov = hit.mean()
+                if cov >= config.coverage:
+                    # the next subgoals are the first important states a run meets
+                    when = reach[:, list(s)].min(axis=1)[hit].mean()
+                    covers.append((s, float(cov), float(when)))
+            if covers:
+                best, cov, _ = min(covers, key=lambda c: (c[2], -c[1], c[0]))
+                return _with_completing_rest(list(best), reached, ends_here, cov, True)
     return NextDecision([], False, 0.0)
+
+
+def _with_completing_rest(
+    chosen: list[int],
+    reached_by: np.ndarray,
+    ends_here: np.ndarray,
+    coverage: float,
+    completing: bool = False,
+) -> NextDecision:
+    """``chosen``, plus the candidates that end the task on positives ``chosen`` misses.
+
+    A minority branch that completes at once (c of (a;b)|c when most successes go through a)
+    would otherwise be lost. A candidate is added when at least two missed positives end on it.
+    """
+    reached = reached_by[:, chosen].any(axis=1)
+    missed = ~reached
+    completing = completing or bool(ends_here[reached][:, chosen].any())
+    if missed.sum() >= 2:
+        counts = ends_here[missed].sum(axis=0)
+        extra = [int(j) for j in np.argsort(-counts, kind="stable") if counts[j] >= 2]
+        extra = [j for j in extra if j not in chosen]
+        if extra:
+            chosen = chosen + extra
+            coverage = float((reached | ends_here[:, extra].any(axis=1)).mean())
+            completing = True
+    return NextDecision(chosen, completing, coverage)
 
 
 def _earliest(
