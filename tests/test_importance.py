@@ -158,6 +158,8 @@ def test_a_minority_branch_that_completes_is_kept():
     via_c = [[0, 4, C], [0, 5, C]]
     d = decide(via_a + via_c, cands=(A, B, C))
     assert sorted([A, B, C][j] for j in d.next) == [A, C] and d.completing
+    # b ends every run through a, but only after a: it is not next from here
+    assert B not in [[A, B, C][j] for j in d.next]
     # a single such trajectory is not enough evidence
     d = decide(via_a + via_c[:1], cands=(A, B, C))
     assert [[A, B, C][j] for j in d.next] == [A] and not d.completing

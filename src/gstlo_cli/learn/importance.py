@@ -18,7 +18,9 @@ Decisions (the paper is silent or the probe of DESIGN.md section 5 showed a need
   positive trajectories visit one of them before their final state; among equally small sets,
   the one that tends to come first (it occurs before the competitor's last visit most often).
   A candidate that *is* the final state (the subgoal that completes the task) becomes next only
-  where the task's word lengths allow a completion at that depth. When no continuing cover
+  where the task's word lengths allow a completion at that depth, and a positive counts as
+  ending on it only when it met no candidate on the way (b ends the a;b runs of (a;b)|c, but
+  only after a). When no continuing cover
   exists, a minimal set of candidates each passed on the way *or* ending the task must reach
   ``coverage`` of the positives (the mixed {a, c} of (a;b)|c); among equally small sets, the
   one the runs meet first. Either way, a candidate that ends at least two of the positives the
@@ -287,6 +289,10 @@ def next_states(
             first[i, any_hit] = f[any_hit] + 1
             last[i, any_hit] = lst[any_hit] + 1
     present = np.isfinite(first)
+    # A positive "ends on" a candidate only when it met no candidate on the way: b ends the
+    # a;b runs of (a;b)|c, but only after a, so b does not complete the task from here.
+    if continuing_allowed:
+        at_end = at_end & ~present.any(axis=1, keepdims=True)
     ends_here = at_end if completing_allowed else np.zeros_like(at_end)
     if continuing_allowed:
         for k in range(1, min(config.max_cover_size, n_c) + 1):
