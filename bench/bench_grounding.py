@@ -10,7 +10,8 @@ JSON with the mean accuracy at the budget, the target, and the machine.
     python bench/bench_grounding.py --setting minihack  # 10 x 10, 6 objects, 6 x 5, 2 M
 
 The full settings are cluster-sized (30 runs of 1-2 M steps): pass `--ray ADDRESS`, or
-`--workers N` on a bigger machine.
+`--workers N` on a bigger machine; `--tasks N --seeds M` runs the first part of the grid (the
+same tasks and seeds as the full one) and says so in the JSON.
 """
 
 from __future__ import annotations
@@ -44,8 +45,14 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=None, help="override the budget")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--ray", default=None, help="Ray cluster address")
+    parser.add_argument("--tasks", type=int, default=None, help="fewer tasks (part of the grid)")
+    parser.add_argument("--seeds", type=int, default=None, help="fewer seeds (part of the grid)")
     args = parser.parse_args()
     extra, budget, target = SETTINGS[args.setting]
+    extra = list(extra)
+    for flag, value in (("--tasks", args.tasks), ("--seeds", args.seeds)):
+        if value is not None:
+            extra[extra.index(flag) + 1] = str(value)
     budget = args.steps or budget
     out = args.out or Path("results") / f"bench-grounding-{args.setting}"
     cmd = [sys.executable, "-m", "gstlo_cli", "experiment", *extra, "--methods", "gstlo"]
@@ -73,6 +80,7 @@ def main() -> None:
     report = {
         "benchmark": "grounding",
         "setting": args.setting,
+        "protocol": "full" if args.tasks is None and args.seeds is None else "part of the grid",
         "command": " ".join(cmd[1:]),
         "wall_seconds": wall,
         "panels": panels,
