@@ -81,6 +81,13 @@ def test_aggregation_of_hand_made_metric_files(tmp_path):
     assert summary["table"]["tiny"]["gstlo"]["accuracy"]["100"]["mean"] == pytest.approx(0.75)
 
 
+def test_the_costly_method_runs_first_then_seed_major(tmp_path):
+    exp = _exp(methods=["gstlo", "baseline2", "baseline1"], tasks=2, seeds=2)
+    order = [(c.method, c.seed, c.task_index) for c in ex.plan(exp, tmp_path)]
+    assert order[:4] == [("baseline2", s, i) for s in (0, 1) for i in (0, 1)]
+    assert order[4:] == [(m, s, i) for s in (0, 1) for i in (0, 1) for m in ("gstlo", "baseline1")]
+
+
 def test_a_rerun_skips_finished_runs_and_resumes_cut_off_ones(tmp_path):
     from gstlo_cli.evaluate.grounding import GroundJob, start_run
     from gstlo_cli.evaluate.rundir import read_jsonl

@@ -206,9 +206,11 @@ def panel_tasks(exp: Experiment, panel: Panel) -> list[str]:
 
 
 def plan(exp: Experiment, out: Path) -> list[Cell]:
-    """Every cell of the grid, in the order they are run (seed-major, so early results span
-    every method and task)."""
-    from gstlo_cli.evaluate.methods import check_method
+    """Every cell of the grid, in the order they are run: the costlier methods first
+    (``methods.RELATIVE_COST``; longest-processing-time-first, so that the short runs fill the
+    pool at the end instead of one long run finishing alone), and within equal cost seed-major,
+    so early results span every method and task."""
+    from gstlo_cli.evaluate.methods import RELATIVE_COST, check_method
 
     for m in exp.methods:
         check_method(m)
@@ -236,6 +238,7 @@ def plan(exp: Experiment, out: Path) -> list[Cell]:
                             overrides=dict(exp.overrides.get(method, {})),
                         )
                     )
+    cells.sort(key=lambda c: -RELATIVE_COST.get(c.method, 1.0))  # stable: seed-major kept
     return cells
 
 

@@ -31,6 +31,13 @@ METHODS = (
 )
 
 
+#: Wall time per environment step relative to ``gstlo``, for scheduling a grid only (the
+#: costlier runs go first, so that short ones fill the pool at the end). Measured on the quick
+#: Letter grid (``results/q100b-letter``): Baseline-2's runs took 290 to 450 s, the others 40
+#: to 100 s, for the same 100 k steps.
+RELATIVE_COST = {"baseline2": 4.0}
+
+
 def check_method(method: str) -> None:
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
