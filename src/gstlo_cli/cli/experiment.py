@@ -62,7 +62,7 @@ def experiment_command(
     ] = None,
     quick: Annotated[
         bool,
-        typer.Option(help="Small maps, 2 tasks x 2 seeds, 20k steps (about 20 min on 2 cores)."),
+        typer.Option(help="Small maps, 2 tasks x 2 seeds, 100k steps (about 20 min on 2 cores)."),
     ] = False,
     aggregate_only: Annotated[
         bool, typer.Option(help="Only aggregate the runs already under --out.")
