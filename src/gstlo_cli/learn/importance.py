@@ -20,11 +20,11 @@ Decisions (the paper is silent or the probe of DESIGN.md section 5 showed a need
   A candidate that *is* the final state (the subgoal that completes the task) becomes next only
   where the task's word lengths allow a completion at that depth, and a positive counts as
   ending on it only when it met no candidate on the way (b ends the a;b runs of (a;b)|c, but
-  only after a). When no continuing cover
-  exists, a minimal set of candidates each passed on the way *or* ending the task must reach
-  ``coverage`` of the positives (the mixed {a, c} of (a;b)|c); among equally small sets, the
-  one the runs meet first. Either way, a candidate that ends at least two of the positives the
-  chosen set misses is added (the minority branch c of (a;b)|c when most successes go via a).
+  only after a). When no continuing cover exists, a minimal set of candidates each passed on
+  the way *or* ending the task must reach ``coverage`` of the positives (the mixed {a, c} of
+  (a;b)|c); among equally small sets, the one the runs meet first. Either way, a candidate that
+  ends at least two of the positives the chosen set misses is added (the minority branch c of
+  (a;b)|c when most successes go via a).
   ``"importance"``: every candidate is next (the paper's literal rule).
 - ``gamma`` (default 0.99): the paper gives none for eq. 5.
 """
