@@ -282,7 +282,7 @@ def match(
                 if s not in states:
                     states.append(s)
 
-    def ok(assign: dict[int, str], final: bool) -> bool:
+    def ok(assign: dict[int, str]) -> bool:
         for task, tree in zip(views, trees, strict=True):
             for node in tree:
                 if not all(s in assign for s in node.path):
@@ -314,7 +314,7 @@ def match(
         if truncated:
             return
         if i == len(states):
-            if ok(assign, final=True):
+            if ok(assign):
                 found.append(dict(assign))
                 if len(found) >= max_labelings:
                     truncated = True
@@ -323,7 +323,7 @@ def match(
             if symbol in used:
                 continue
             assign[states[i]] = symbol
-            if ok(assign, final=False):
+            if ok(assign):
                 used.add(symbol)
                 search(i + 1, assign, used)
                 used.discard(symbol)
