@@ -151,7 +151,8 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 #: ``--quick``: small maps, 2 tasks x 2 seeds, a small budget and small networks, so that the
 #: grid of three methods finishes in about 20 minutes on a 2-core machine (measured at 100 k
-#: steps: Letter 20 min 40 s, Room 19 min 26 s, before the costlier-first ordering; README).
+#: steps: Letter 20 min 40 s, Room 19 min 26 s, before the costlier-first ordering; Letter
+#: 15 min 33 s with it; README).
 QUICK = {
     "panels": {
         "letter": Panel("letter-7x7-quick", "letter", {"size": 7, "letters": 3}),
