@@ -67,18 +67,15 @@ class _Task:
     """
 
     def __init__(self, fsm: nx.DiGraph) -> None:
-        self.fsm = fsm
         self.symbols = symbols_of(fsm)
         start, self._end = initial_node(fsm), accepting_node(fsm)
         self._symbol = {n: d.get("symbol") for n, d in fsm.nodes(data=True)}
         self._succ = {n: tuple(fsm.successors(n)) for n in fsm}
         self._start = frozenset(self._succ[start])
-        words = frozenset(language(fsm, satisfiable_only=True))
         minimal: dict[tuple[str, ...], set] = {}
-        for word in words:
+        for word in language(fsm, satisfiable_only=True):
             for i in range(len(word) + 1):
                 minimal.setdefault(word[:i], set()).add(word[i] if i < len(word) else END)
-        self.words = words
         self.minimal_following = {k: frozenset(v) for k, v in minimal.items()}
         self._runs: dict[tuple[str, ...], tuple[frozenset, int | None]] = {(): (self._start, None)}
         self._following: dict[tuple[str, ...], frozenset] = {}
@@ -164,10 +161,6 @@ class _Task:
 
     def is_word(self, path: tuple[str, ...]) -> bool:
         return self.is_prefix(path) and self.run(path)[1] == len(path)
-
-
-def _task_view(fsm: nx.DiGraph) -> _Task:
-    return _Task(fsm)
 
 
 def _tree_view(graph: nx.DiGraph, frontier: Collection[str]) -> list[_Node]:
@@ -269,7 +262,7 @@ def match(
             return result
         return match(rebuilt, tasks, exact_children=False, max_labelings=max_labelings)
 
-    views = [_task_view(t) for t in tasks]
+    views = [_Task(t) for t in tasks]
     trees = [_tree_view(g, f) for g, f in rebuilt]
     complete = all(
         not (set(f) | {n for n, d in g.nodes(data=True) if d.get("frontier")}) for g, f in rebuilt
