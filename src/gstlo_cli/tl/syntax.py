@@ -273,7 +273,7 @@ def parse(text: str, *, lark_only: bool = False) -> Formula:
         raise FormulaSyntaxError("empty formula", text, line, column, ("a symbol", "'('"))
     # The lean driver over Lark's table does the common case; Lark itself parses (and reports)
     # whatever the driver does not accept, so errors always come from Lark.
-    tree = _fast_parser().parse(text) if lark_only is False else None
+    tree = None if lark_only else _fast_parser().parse(text)
     if tree is None:
         try:
             tree = _parser().parse(text)
