@@ -63,12 +63,16 @@ class ConfigFile:
         return json.dumps(self.to_dict(), indent=2, sort_keys=True)
 
     @classmethod
-    def from_json(cls, text: str) -> ConfigFile:
+    def _from_text(cls, text: str, loads: Any, error: type[Exception], kind: str) -> ConfigFile:
         try:
-            data = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise ConfigError("<root>", f"not valid JSON: {exc}") from exc
+            data = loads(text)
+        except error as exc:
+            raise ConfigError("<root>", f"not valid {kind}: {exc}") from exc
         return cls.from_dict(data)
+
+    @classmethod
+    def from_json(cls, text: str) -> ConfigFile:
+        return cls._from_text(text, json.loads, json.JSONDecodeError, "JSON")
 
     def to_toml(self) -> str:
         data = self.to_dict()
@@ -82,11 +86,7 @@ class ConfigFile:
 
     @classmethod
     def from_toml(cls, text: str) -> ConfigFile:
-        try:
-            data = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError("<root>", f"not valid TOML: {exc}") from exc
-        return cls.from_dict(data)
+        return cls._from_text(text, tomllib.loads, tomllib.TOMLDecodeError, "TOML")
 
     @classmethod
     def load(cls, path: str | Path) -> ConfigFile:
