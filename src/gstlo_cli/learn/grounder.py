@@ -26,7 +26,8 @@ cannot serve two tasks).
 Decisions where the paper is vague are documented on ``LearnerConfig`` fields and here:
 - A node is *next* to the working node by the rule of ``importance.next_states``; the task FSM
   is used only for its word lengths (a child that completes the task must sit at a depth some
-  word has; a node deeper than the longest word gets no children).
+  word has; a node deeper than the longest word gets no children) and its branching by depth
+  (``branching_by_depth``: how many next states a cover may have there).
 - Candidates (importance >= kappa) are kept per working node and join ``S_I`` only when the
   node is expanded and they are chosen as its next states, so early spurious candidates never
   take one of the ``|G| + 2`` FF heads.
@@ -65,6 +66,7 @@ from gstlo_cli.learn.config import LearnerConfig
 from gstlo_cli.learn.importance import (
     Importance,
     next_states,
+    peaks,
     segment_exponents,
     select_candidates,
 )
@@ -192,7 +194,9 @@ class Grounder:
                 raise ValueError(f"Grounder: environment {k} has another action space")
         self.task_fsms = [compile_fsm(t) for t in tasks]
         self.symbols = tuple(sorted({s for f in self.task_fsms for s in symbols_of(f)}))
-        self.word_lengths = [sorted({len(w) for w in language(f)}) for f in self.task_fsms]
+        words = [language(f) for f in self.task_fsms]
+        self.word_lengths = [sorted({len(w) for w in ws}) for ws in words]
+        self.branching = [branching_by_depth(ws) for ws in words]
         self.max_depth = max(max(w) for w in self.word_lengths)
         self.n_heads = cfg.max_important_states or len(self.symbols) + 2
 
@@ -579,11 +583,13 @@ class Grounder:
                 if pos_segs
                 else np.zeros(0, np.int64)
             )
-            values = imp.values(table[in_pos])
+            values = imp.values(table)
+            # Peaks of L_omega along the positives only (peak_fraction; 0 keeps every state).
+            in_pos = in_pos[peaks(values, ids[: len(pos)], icfg.peak_fraction)[in_pos]]
             exclude = self._si_emb[fsm.path_states(node)] if node != "v0" else None
             chosen = in_pos[
                 select_candidates(
-                    table[in_pos], values, icfg.kappa, cfg.similarity, exclude=exclude
+                    table[in_pos], values[in_pos], icfg.kappa, cfg.similarity, exclude=exclude
                 )
             ]
             found = [self._add_pending(k, node, table, table_src, int(r)) for r in chosen]
@@ -608,6 +614,7 @@ class Grounder:
                     icfg,
                     completing_allowed=(depth + 1) in self.word_lengths[k],
                     continuing_allowed=any(w > depth + 1 for w in self.word_lengths[k]),
+                    cover_size=self.branching[k].get(depth, 1),
                 )
                 children = [self._commit(k, pending[cand[j]]) for j in decision.next]
                 children = [c for c in children if c is not None]
@@ -827,6 +834,19 @@ class Grounder:
 
 
 # -- helpers --------------------------------------------------------------------------------
+
+
+def branching_by_depth(words: Any) -> dict[int, int]:
+    """Depth -> the most distinct next symbols any prefix of that length has among ``words``
+    (the task language): the largest cover ``next_states`` tries at a node of that depth."""
+    following: dict[tuple[str, ...], set[str]] = {}
+    for w in words:
+        for i in range(len(w)):
+            following.setdefault(tuple(w[:i]), set()).add(w[i])
+    out: dict[int, int] = {}
+    for prefix, nxt in following.items():
+        out[len(prefix)] = max(out.get(len(prefix), 0), len(nxt))
+    return out
 
 
 def success_bits(rewards: Any, infos: dict, ended: np.ndarray) -> np.ndarray:

@@ -13,6 +13,14 @@ Decisions (the paper is silent or the probe of DESIGN.md section 5 showed a need
 - Candidates: distinct states of the positive segments with ``L_omega >= kappa`` that are not
   the working node's own state or an ancestor's; near-duplicates (cosine similarity >=
   ``similarity``) are merged, keeping the most important.
+- Peaks (``peak_fraction``, default 0.5, 0 turns it off): a candidate must also be a local
+  maximum of ``L_omega`` along the positive trajectories (at least as important as the states
+  just before and after it) in at least that fraction of its visits. ``f_theta`` puts
+  neighbouring cells close together, so the cells from which the runs step onto a subgoal
+  inherit much of its importance; without this test they pass ``kappa`` too, and since they
+  come *before* the subgoal on the way to it (and the subgoal that completes the task is the
+  final state, which a cover does not count), the cover rule chose them (the 9 x 9 run of
+  ``(f|a|d)&(b|g|c;e)`` expanded ``v0`` into two cells next to ``e``).
 - Which candidates come *next* to the working node (``next_rule``):
   ``"cover"`` (default): a minimal set of candidates such that (at least ``coverage`` of) the
   positive trajectories visit one of them before their final state; among equally small sets,
@@ -26,6 +34,9 @@ Decisions (the paper is silent or the probe of DESIGN.md section 5 showed a need
   ends at least two of the positives the chosen set misses is added (the minority branch c of
   (a;b)|c when most successes go via a).
   ``"importance"``: every candidate is next (the paper's literal rule).
+- ``max_cover_size`` (default None): the largest set tried as a cover; None takes the task's
+  branching at the node's depth (the most next symbols any prefix of that length has in the
+  task language; 6 at ``v0`` of ``(f|a|d)&(b|g|c;e)``), an int fixes it for every node.
 - ``gamma`` (default 0.99): the paper gives none for eq. 5.
 """
 
@@ -75,8 +86,11 @@ class ImportanceConfig:
     """How discovered states are judged next to the working node (see module docstring)."""
     coverage: float = 0.9
     """Fraction of positive trajectories a "cover" set must reach before their final state."""
-    max_cover_size: int = 3
-    """Largest candidate set tried as a cover (the branching of a node of the task FSM)."""
+    max_cover_size: int | None = None
+    """Largest candidate set tried as a cover; None: the task's branching at the node's depth."""
+    peak_fraction: float = 0.5
+    """A candidate must be a local maximum of L_omega along the positive trajectories in at
+    least this fraction of its visits (module docstring); 0 turns the test off."""
     reset_per_node: bool = True
     """Re-initialise L_omega whenever a new working node is chosen (its targets change)."""
 
@@ -256,6 +270,7 @@ def next_states(
     config: ImportanceConfig,
     completing_allowed: bool = True,
     continuing_allowed: bool = True,
+    cover_size: int | None = None,
 ) -> NextDecision:
     """Decide which candidates come next to the working node (``next_rule``, module docstring).
 
@@ -263,6 +278,8 @@ def next_states(
     positive trajectories conditioned on the working node, cut where its state was reached.
     ``completing_allowed`` / ``continuing_allowed``: whether the task's word lengths allow a
     child at this depth to complete the task / to be followed by more subgoals.
+    ``cover_size``: the largest cover tried when ``config.max_cover_size`` is None (the task's
+    branching at this depth; 3 when not given).
     """
     n_c = len(candidates)
     if n_c == 0 or not trajectories:
@@ -289,18 +306,16 @@ def next_states(
             first[i, any_hit] = f[any_hit] + 1
             last[i, any_hit] = lst[any_hit] + 1
     present = np.isfinite(first)
+    largest = config.max_cover_size or cover_size or 3
+    largest = min(int(largest), n_c)
     # A positive "ends on" a candidate only when it met no candidate on the way: b ends the
     # a;b runs of (a;b)|c, but only after a, so b does not complete the task from here.
     if continuing_allowed:
         at_end = at_end & ~present.any(axis=1, keepdims=True)
     ends_here = at_end if completing_allowed else np.zeros_like(at_end)
     if continuing_allowed:
-        for k in range(1, min(config.max_cover_size, n_c) + 1):
-            covers = []
-            for s in itertools.combinations(range(n_c), k):
-                cov = present[:, list(s)].any(axis=1).mean()
-                if cov >= config.coverage:
-                    covers.append((s, float(cov)))
+        for k in range(1, largest + 1):
+            covers = _covers(present, k, config.coverage)
             if covers:
                 best, cov = _earliest(covers, first, last)
                 return _with_completing_rest(list(best), present | ends_here, ends_here, cov)
@@ -313,15 +328,13 @@ def next_states(
         if continuing_allowed:
             reach = np.minimum(reach, first)
         reached = np.isfinite(reach)
-        for k in range(1, min(config.max_cover_size, n_c) + 1):
+        for k in range(1, largest + 1):
             covers = []
-            for s in itertools.combinations(range(n_c), k):
+            for s, cov in _covers(reached, k, config.coverage):
                 hit = reached[:, list(s)].any(axis=1)
-                cov = hit.mean()
-                if cov >= config.coverage:
-                    # the next subgoals are the first important states a run meets
-                    when = reach[:, list(s)].min(axis=1)[hit].mean()
-                    covers.append((s, float(cov), float(when)))
+                # the next subgoals are the first important states a run meets
+                when = reach[:, list(s)].min(axis=1)[hit].mean()
+                covers.append((s, cov, float(when)))
             if covers:
                 best, cov, _ = min(covers, key=lambda c: (c[2], -c[1], c[0]))
                 return _with_completing_rest(list(best), reached, ends_here, cov, True)
@@ -354,6 +367,59 @@ def _with_completing_rest(
     return NextDecision(chosen, completing, coverage)
 
 
+MAX_TIED_COVERS = 64
+"""``_earliest`` compares covers pairwise: beyond this many, only the best covering are compared."""
+
+
+def _covers(hits: np.ndarray, k: int, coverage: float) -> list[tuple[tuple[int, ...], float]]:
+    """Every ``k``-subset of the columns of ``hits`` (bool [runs, candidates]) whose union
+    reaches at least ``coverage`` of the runs, with that fraction, in combinations order.
+
+    The runs a candidate reaches are one Python int used as a bit set, so a union is ``|`` and
+    its size ``int.bit_count``: the large branchings of ``v0`` (6 next symbols, 20 candidates
+    give 38,760 sets) stay cheap.
+    """
+    n_t, n_c = hits.shape
+    weights = 1 << np.arange(n_t, dtype=object)
+    cols = [int(weights[hits[:, j]].sum()) for j in range(n_c)]
+    need = coverage * n_t
+    out = []
+    for s in itertools.combinations(range(n_c), k):
+        u = 0
+        for j in s:
+            u |= cols[j]
+        c = u.bit_count()
+        if c >= need:
+            out.append((s, c / n_t))
+    return out
+
+
+def peaks(values: np.ndarray, sequences: list[np.ndarray], fraction: float) -> np.ndarray:
+    """bool [U]: rows of the table that are local maxima of ``values`` in at least ``fraction``
+    of their visits along ``sequences`` (row ids in time order; ``peak_fraction``).
+
+    A visit is a local maximum when its value is at least that of the states just before and
+    just after it (a sequence's ends compare with their one neighbour). Rows never visited are
+    False; ``fraction <= 0`` makes every row True.
+    """
+    n = len(values)
+    if fraction <= 0:
+        return np.ones(n, dtype=bool)
+    visits = np.zeros(n, dtype=np.int64)
+    tops = np.zeros(n, dtype=np.int64)
+    for seq in sequences:
+        seq = np.asarray(seq, dtype=np.int64)
+        if seq.size == 0:
+            continue
+        v = values[seq]
+        top = np.ones(seq.size, dtype=bool)
+        top[1:] &= v[1:] >= v[:-1]
+        top[:-1] &= v[:-1] >= v[1:]
+        np.add.at(visits, seq, 1)
+        np.add.at(tops, seq[top], 1)
+    return (visits > 0) & (tops >= fraction * visits)
+
+
 def _earliest(
     covers: list[tuple[tuple[int, ...], float]], first: np.ndarray, last: np.ndarray
 ) -> tuple[tuple[int, ...], float]:
@@ -361,6 +427,8 @@ def _earliest(
     most often (a prerequisite is always visited before what depends on it)."""
     if len(covers) == 1:
         return covers[0]
+    if len(covers) > MAX_TIED_COVERS:
+        covers = sorted(covers, key=lambda c: -c[1])[:MAX_TIED_COVERS]
     scores = []
     for s, _ in covers:
         f_s = first[:, list(s)].min(axis=1)
