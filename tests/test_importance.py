@@ -9,6 +9,7 @@ from gstlo_cli.learn.importance import (
     Importance,
     ImportanceConfig,
     next_states,
+    peaks,
     segment_exponents,
     select_candidates,
 )
@@ -146,8 +147,17 @@ def test_a_branch_that_completes_at_once_joins_a_continuing_one():
     via_a = [[0, A, 4, B], [0, 5, A, 6, B], [0, A, B]]
     d = decide(via_c + via_a, cands=(A, B, C))
     assert sorted([A, B, C][j] for j in d.next) == [A, C] and d.completing
-    # without completion at this depth (the words of a;b), nothing is next: c cannot end it
+    # without completion at this depth (the words of a;b), c cannot end it: the runs that end
+    # on c at once are left out (skip_early_endings), and a covers the rest
     d = decide(via_c + via_a, cands=(A, B, C), completing_allowed=False)
+    assert [[A, B, C][j] for j in d.next] == [A] and not d.completing
+    d = next_states(
+        onehot([A, B, C]),
+        [onehot(t) for t in via_c + via_a],
+        0.9,
+        cfg(skip_early_endings=False),
+        completing_allowed=False,
+    )
     assert d.next == []
 
 
@@ -178,3 +188,95 @@ def test_training_is_deterministic_given_a_seed():
     b, _, mb = train(pos, neg, ImportanceConfig(), steps=20)
     assert ma == mb
     np.testing.assert_array_equal(a.values(table), b.values(table))
+
+
+def test_peaks_keep_the_subgoal_and_drop_the_cell_before_it():
+    # Rows: 0 start, X=4 the cell the runs step onto the subgoal from, L=1 the subgoal, 5/6
+    # ordinary cells. f_theta puts X close to L, so X is important too, but less than L.
+    X, L = 4, 1
+    values = np.zeros(D, dtype=np.float32)
+    values[[X, L, 5, 6]] = [0.85, 0.95, 0.2, 0.1]
+    ends_on_l = [np.array([0, 5, X, L]), np.array([0, 6, 5, X, L])]
+    passes_l = [np.array([0, X, L, 5, 6]), np.array([0, 6, X, L, X, 5])]
+    passes_x = [np.array([0, 5, X, 6])]  # next to L without stepping on it
+    seqs = ends_on_l + passes_l + passes_x
+    top = peaks(values, seqs, 0.5)
+    assert top[L] and not top[X]
+    assert not top[[2, 3, 7]].any()  # never visited
+    # X is a local maximum in one of its 6 visits (in passes_x only): a fraction of 0.15 keeps
+    # it, 0.5 does not, and 0 keeps every row.
+    assert peaks(values, seqs, 0.15)[X]
+    assert peaks(values, seqs, 0.0).all()
+
+
+def test_peaks_keep_two_subgoals_passed_one_after_the_other():
+    # a;b with cells in between: both are peaks, the cells between are not.
+    values = np.zeros(D, dtype=np.float32)
+    values[[A, B, 4, 5]] = [0.9, 0.92, 0.5, 0.6]
+    top = peaks(values, [np.array([0, 4, A, 5, 4, B]), np.array([0, A, 4, 5, B])], 0.5)
+    assert top[A] and top[B] and not top[4]
+
+
+def test_covers_match_brute_force():
+    import itertools
+
+    from gstlo_cli.learn.importance import _covers
+
+    rng = np.random.default_rng(7)
+    hits = rng.random((90, 7)) < 0.3
+    for k in (1, 2, 3):
+        want = [
+            (s, float(hits[:, list(s)].any(axis=1).mean()))
+            for s in itertools.combinations(range(7), k)
+            if hits[:, list(s)].any(axis=1).mean() >= 0.6
+        ]
+        got = _covers(hits, k, 0.6)
+        assert [s for s, _ in got] == [s for s, _ in want]
+        np.testing.assert_allclose([c for _, c in got], [c for _, c in want])
+
+
+def test_a_cover_may_be_as_large_as_the_task_branching():
+    # (a|b|c|d);e from v0: each of the four first subgoals is passed by a quarter of the runs
+    # (D4 = 8 is the fourth candidate; every run ends on e = 10).
+    D4, E = 8, 10
+    trajs = [[0, 4, s, 5, E] for s in (A, B, C, D4)] * 3
+    cands = (A, B, C, D4)
+    assert decide(trajs, cands=cands).next == []  # no cover of at most 3 reaches 90 %
+    d = decide(trajs, cands=cands, cover_size=4)
+    assert sorted(d.next) == [0, 1, 2, 3]
+    # an int in the config fixes the size whatever the task says
+    fixed = next_states(
+        onehot(list(cands)),
+        [onehot(t) for t in trajs],
+        0.9,
+        cfg(max_cover_size=3),
+        cover_size=4,
+    )
+    assert fixed.next == []
+
+
+def test_branching_by_depth_follows_the_task_language():
+    from gstlo_cli.learn.grounder import branching_by_depth
+    from gstlo_cli.tl import compile_fsm, language
+
+    b = branching_by_depth(language(compile_fsm("(f|a|d)&(b|g|c;e)")))
+    # (f|a|d)&((b|g|c);e). v0: any of f, a, d, b, g, c; after a: b, g or c; after c, e: f, a
+    # or d
+    assert b == {0: 6, 1: 3, 2: 3}
+    assert branching_by_depth(language(compile_fsm("a;b;c"))) == {0: 1, 1: 1, 2: 1}
+
+
+def test_runs_that_end_too_early_are_left_out_of_a_continuing_cover():
+    # At the node of g (depth 1) of (f|a|d)&((b|g|c);e) no word ends at depth 2. Runs whose FF
+    # path passed a on the way to g end on e with nothing between; the others pass e and end
+    # on a left letter (f = 4 here). e = 5, g = 0 the node's own state.
+    G, E, F = 0, 5, 4
+    through = [[G, 6, E, 7, F], [G, E, 6, F], [G, 7, E, F]] * 2
+    early = [[G, 6, E], [G, E], [G, 7, 6, E], [G, 6, 7, E]]
+    trajs = [onehot(t) for t in through + early]
+    d = next_states(onehot([E, F]), trajs, 0.9, cfg(), completing_allowed=False)
+    assert d.next == [0] and d.coverage == 1.0
+    off = next_states(
+        onehot([E, F]), trajs, 0.9, cfg(skip_early_endings=False), completing_allowed=False
+    )
+    assert off.next == []  # e is on the way in 6 of 10 runs only

@@ -633,7 +633,14 @@ class Grounder:
                     self._new_working_node(k)
                     return
         if fsm.conditioned_count >= cfg.max_node_trajectories:
-            self._event(k, "dead_end", node=node)
+            self._event(
+                k,
+                "dead_end",
+                node=node,
+                positives=stats["positives"],
+                candidates=len(fsm.discovered.get(node, [])),
+                stale=fsm.stale,
+            )
             fsm.close_dead_end(self.rng)
             self._new_working_node(k)
 

@@ -34,6 +34,13 @@ Decisions (the paper is silent or the probe of DESIGN.md section 5 showed a need
   ends at least two of the positives the chosen set misses is added (the minority branch c of
   (a;b)|c when most successes go via a).
   ``"importance"``: every candidate is next (the paper's literal rule).
+- ``skip_early_endings`` (default True): where the task's word lengths do not let a child at
+  this depth complete the task, a positive that ends with no candidate on the way must have met
+  a subgoal *before* the working node's state was reached (the FF path to a node passes letters
+  the rebuild does not know yet: ``a`` on the way to ``g`` in ``(f|a|d)&((b|g|c);e)``, after
+  which ``e`` alone completes). Such a run says nothing about what comes next here, and it is
+  left out of the cover, whose coverage is then counted over the other positives. Without this,
+  such runs kept every cover below ``coverage`` and the node was given up on.
 - ``max_cover_size`` (default None): the largest set tried as a cover; None takes the task's
   branching at the node's depth (the most next symbols any prefix of that length has in the
   task language; 6 at ``v0`` of ``(f|a|d)&(b|g|c;e)``), an int fixes it for every node.
@@ -91,6 +98,9 @@ class ImportanceConfig:
     peak_fraction: float = 0.5
     """A candidate must be a local maximum of L_omega along the positive trajectories in at
     least this fraction of its visits (module docstring); 0 turns the test off."""
+    skip_early_endings: bool = True
+    """Leave out of a continuing cover the positives that end with no candidate on the way at
+    a depth where the task cannot end (module docstring)."""
     reset_per_node: bool = True
     """Re-initialise L_omega whenever a new working node is chosen (its targets change)."""
 
@@ -306,6 +316,11 @@ def next_states(
             first[i, any_hit] = f[any_hit] + 1
             last[i, any_hit] = lst[any_hit] + 1
     present = np.isfinite(first)
+    if config.skip_early_endings and not completing_allowed:
+        keep = present.any(axis=1)
+        if not keep.any():
+            return NextDecision([], False, 0.0)
+        first, last, at_end, present = first[keep], last[keep], at_end[keep], present[keep]
     largest = config.max_cover_size or cover_size or 3
     largest = min(int(largest), n_c)
     # A positive "ends on" a candidate only when it met no candidate on the way: b ends the
