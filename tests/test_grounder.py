@@ -268,3 +268,53 @@ def test_config_round_trip_and_errors(tmp_path):
         LearnerConfig.from_dict({"exploration": "greedy"})
     with pytest.raises(ConfigError, match="'train_every'.*integer"):
         LearnerConfig.from_dict({"train_every": "5"})
+
+
+def test_borrowed_negatives_pass_the_path_in_order():
+    """Failures stored for other nodes that pass the working node's path in order are cut
+    where they reach its state; the node's own conditioned failures are not borrowed again."""
+    from gstlo_cli.learn.buffers import Trajectory
+    from gstlo_cli.learn.grounder import ImportantState
+    from gstlo_cli.learn.representation import RepresentationConfig
+
+    torch.set_num_threads(1)
+    g = make_grounder(representation=RepresentationConfig(kind="pixels"), similarity=0.9999)
+    env = g.envs[0]
+
+    def view(*cells):
+        out = []
+        for cell in cells:
+            env.pos[0] = cell
+            out.append(env._obs()[0])
+        return np.stack(out)
+
+    P, Q, x, y, z = (1, 1), (3, 3), (0, 2), (4, 4), (2, 1)
+    for i, obs in enumerate(view(P, Q)):
+        g.S_I.append(ImportantState(i, obs, 0, 0, 0, "v0", 0))
+    g._refresh_si()
+    rng = np.random.default_rng(0)
+    fsm = g.rebuilt[0]
+    fsm.expand([0], rng)  # v0 -> n1 (P), working n1
+    fsm.expand([1], rng)  # n1 -> n2 (Q), working n2
+    assert fsm.working_node == "n2"
+
+    def traj(cells, node="v0", cond=0):
+        obs = view(*cells)
+        return Trajectory(obs, np.zeros(len(cells) - 1, np.int64), False, 0, node, cond, 0)
+
+    in_order = traj([x, P, y, Q, z])
+    wrong_order = traj([x, Q, y, P, z])
+    neither = traj([x, y, z])
+    own = traj([P, Q, x], node="n2", cond=1)
+    failed_guidance = traj([y, P, Q, x], node="n2", cond=-1)  # guidance failed, passed anyway
+    for t in (in_order, wrong_order, neither, own, failed_guidance):
+        g.negative.add(t)
+    got = g._borrowed_negatives(0, "n2")
+    assert [(t.obs.tobytes(), t.cond_index) for t in got] == [
+        (in_order.obs.tobytes(), 3),
+        (failed_guidance.obs.tobytes(), 2),
+    ]
+    # at v0 every failure not collected for v0 itself qualifies, cut at its start
+    at_v0 = g._borrowed_negatives(0, "v0")
+    assert [t.cond_index for t in at_v0] == [0, 0]
+    assert {t.node for t in at_v0} == {"n2"}

@@ -138,6 +138,12 @@ class LearnerConfig(ConfigFile):
     """Arrivals at the working node's important state needed before the leaf test is made."""
     max_node_trajectories: int = 4000
     """Conditioned trajectories after which a working node with no next state is given up on."""
+    borrow_negatives: bool = True
+    """When fewer than importance.min_positive trajectories conditioned on the working node
+    failed (pi_exp has learned to finish the task from there, so eq. 5 has nothing to contrast
+    with), other stored failures of the task that pass the node's path in order are used too,
+    cut where they reach its state (``Grounder._borrowed_negatives``); False: only the node's
+    own."""
     max_important_states: int | None = None
     """Size of S_I (and of the FF heads); None: number of task symbols + 2 (spare for mistakes)."""
     buffer_capacity_states: int = 300_000

@@ -38,6 +38,10 @@ Decisions where the paper is vague are documented on ``LearnerConfig`` fields an
   ``next_states`` names at least one child; it is joined to ``vT`` when at least
   ``leaf_fraction`` of the episodes that reached its state succeeded right there; it is given up
   on (``dead_ends``) after ``max_node_trajectories`` conditioned trajectories.
+- Negatives at a node: once ``pi_exp`` finishes the task from the working node every time, no
+  conditioned failure is left to contrast with (a 9 x 9 run held 2,898 conditioned successes
+  and 1 failure at its node, which was then given up on); failures stored for other nodes that
+  pass the node's path in order are then used too (``borrow_negatives``).
 - Checkpoints: ``state_dict`` holds everything but the episodes in progress (an environment's
   state cannot be saved in general). After ``load_state_dict`` the next ``run`` resets every
   environment with a seed derived from the run seed and the number of episodes so far;
@@ -546,6 +550,8 @@ class Grounder:
         node = fsm.working_node
         pos_all = self.positive.select(task=k, node=node, conditioned=True)
         neg_all = self.negative.select(task=k, node=node, conditioned=True)
+        if cfg.borrow_negatives and len(neg_all) < icfg.min_positive:
+            neg_all = neg_all + self._borrowed_negatives(k, node)
         stats = self._node_stats[k]
         depth = fsm.depth(node) if node != "v0" else 0
         # Leaf test: episodes succeed right at the node's own important state.
@@ -643,6 +649,40 @@ class Grounder:
             )
             fsm.close_dead_end(self.rng)
             self._new_working_node(k)
+
+    def _borrowed_negatives(self, k: int, node: str) -> list[Trajectory]:
+        """Stored failures of task ``k`` not collected for ``node`` that pass its path's
+        important states in order, as trajectories cut where they reach the node's state
+        (``LearnerConfig.borrow_negatives``); the latest ``4 x importance.max_trajectories``
+        such failures are looked at. At ``v0`` (no path) every such failure qualifies."""
+        fsm = self.rebuilt[k]
+        limit = 4 * self.config.importance.max_trajectories
+        others = [
+            t for t in self.negative.select(task=k) if not (t.node == node and t.conditioned)
+        ][-limit:]
+        if not others:
+            return []
+        path = fsm.path_states(node) if node != "v0" else []
+        if not path:
+            return [dataclasses.replace(t, cond_index=0) for t in others]
+        lengths = np.array([len(t.obs) for t in others])
+        z = self.representation.embed_unique(np.concatenate([t.obs for t in others]))
+        hits = z @ self._si_emb[path].T >= self.config.similarity  # [sum T, len(path)]
+        out = []
+        start = 0
+        for t, n in zip(others, lengths, strict=True):
+            h = hits[start : start + n]
+            start += n
+            at = -1
+            for j in range(len(path)):
+                later = np.flatnonzero(h[at + 1 :, j])
+                if not later.size:
+                    at = None
+                    break
+                at = at + 1 + int(later[0])
+            if at is not None:
+                out.append(dataclasses.replace(t, cond_index=at))
+        return out
 
     def _new_working_node(self, k: int) -> None:
         self._node_stats[k] = {"arrivals": 0, "leaf_hits": 0, "positives": 0}
