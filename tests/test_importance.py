@@ -280,3 +280,18 @@ def test_runs_that_end_too_early_are_left_out_of_a_continuing_cover():
         onehot([E, F]), trajs, 0.9, cfg(skip_early_endings=False), completing_allowed=False
     )
     assert off.next == []  # e is on the way in 6 of 10 runs only
+
+
+def test_runs_that_end_where_the_node_was_reached_say_nothing():
+    # At the node of b;e (state 0) the next subgoal d = 8 ends 7 runs; 3 runs succeeded at the
+    # node's own state (arrival fired one cell early, then they stepped onto it) and 1 had no
+    # step after the cut. Counted, they keep d below 90 %; left out, d covers every run.
+    N, Dd = 0, 8
+    ends_d = [[N, 4, 5, Dd], [N, 6, Dd], [N, 5, 7, Dd]] * 2 + [[N, 4, Dd]]
+    at_node = [[4, N], [5, N], [6, 4, N], [N]]
+    trajs = [onehot(t) for t in ends_d + at_node]
+    cand = onehot([Dd, A])
+    d = next_states(cand, trajs, 0.9, cfg(), continuing_allowed=False, start=onehot([N])[0])
+    assert d.next == [0] and d.completing and d.coverage == 1.0
+    d = next_states(cand, trajs, 0.9, cfg(), continuing_allowed=False)
+    assert d.next == []  # only the empty cut is dropped: 7 of 10

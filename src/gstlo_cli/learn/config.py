@@ -144,6 +144,10 @@ class LearnerConfig(ConfigFile):
     with), other stored failures of the task that pass the node's path in order are used too,
     cut where they reach its state (``Grounder._borrowed_negatives``); False: only the node's
     own."""
+    max_stale_trajectories: int = 400
+    """A working node with at least min_positive_per_node conditioned positives, no next state
+    and no new candidate in this many conditioned trajectories is given up on (before
+    max_node_trajectories)."""
     max_important_states: int | None = None
     """Size of S_I (and of the FF heads); None: number of task symbols + 2 (spare for mistakes)."""
     buffer_capacity_states: int = 300_000
@@ -171,6 +175,7 @@ class LearnerConfig(ConfigFile):
         """Raise ``ConfigError`` for values out of range (types are checked by ``from_dict``)."""
         _positive(self, "", ["train_every", "rounds_without_discovery", "stage_step_limit"])
         _positive(self, "", ["min_positive_per_node", "leaf_min_arrivals", "max_node_trajectories"])
+        _positive(self, "", ["max_stale_trajectories"])
         _positive(self, "", ["buffer_capacity_states", "max_episode_steps", "metrics_every"])
         _unit_interval(self, "", ["similarity", "leaf_fraction"])
         if self.ff_final_updates < 0:

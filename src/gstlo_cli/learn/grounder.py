@@ -37,7 +37,9 @@ Decisions where the paper is vague are documented on ``LearnerConfig`` fields an
   a new next state), has at least ``min_positive_per_node`` conditioned positives, and
   ``next_states`` names at least one child; it is joined to ``vT`` when at least
   ``leaf_fraction`` of the episodes that reached its state succeeded right there; it is given up
-  on (``dead_ends``) after ``max_node_trajectories`` conditioned trajectories.
+  on (``dead_ends``) after ``max_node_trajectories`` conditioned trajectories, or sooner when it
+  has had enough positives and ``max_stale_trajectories`` trajectories brought no new candidate
+  while no next state could be chosen (waiting longer changes nothing the decision sees).
 - Negatives at a node: once ``pi_exp`` finishes the task from the working node every time, no
   conditioned failure is left to contrast with (a 9 x 9 run held 2,898 conditioned successes
   and 1 failure at its node, which was then given up on); failures stored for other nodes that
@@ -511,7 +513,15 @@ class Grounder:
             stats["positives"] += int(success)
             if plen > 0:
                 stats["arrivals"] += 1
-                stats["leaf_hits"] += int(success and cond == t)
+                # Success right at the node's state: at arrival, or at a state that arrival
+                # detection cannot tell from it (arrival may fire one cell early).
+                stats["leaf_hits"] += int(success and (cond == t or self._is_node_state(traj)))
+
+    def _is_node_state(self, traj: Trajectory) -> bool:
+        """The trajectory's last state is similar to the last important state of its path."""
+        last = int(self.rebuilt[traj.task].graph.nodes[traj.node]["state"])
+        z = self.representation.embed_cached(traj.obs[-1:])[0]
+        return float(z @ self._si_emb[last]) >= self.config.similarity
 
     # -- training period (Algorithm 1, lines 13-35) -------------------------------------------
 
@@ -554,6 +564,7 @@ class Grounder:
             neg_all = neg_all + self._borrowed_negatives(k, node)
         stats = self._node_stats[k]
         depth = fsm.depth(node) if node != "v0" else 0
+        start = self._si_emb[int(fsm.graph.nodes[node]["state"])] if node != "v0" else None
         # Leaf test: episodes succeed right at the node's own important state.
         if (
             node != "v0"
@@ -569,9 +580,6 @@ class Grounder:
             pos = choose(pos_all, icfg.max_trajectories, self.rng)
             neg = choose(neg_all, icfg.max_trajectories, self.rng)
             table, table_src, ids = self._table(pos + neg)
-            start = None
-            if node != "v0":
-                start = self._si_emb[int(fsm.graph.nodes[node]["state"])]
             segs = [pre_fr(table[i], start, cfg.similarity, cfg.pre_fr) for i in ids]
             by = icfg.discount_by
             pos_segs = [
@@ -621,6 +629,7 @@ class Grounder:
                     completing_allowed=(depth + 1) in self.word_lengths[k],
                     continuing_allowed=any(w > depth + 1 for w in self.word_lengths[k]),
                     cover_size=self.branching[k].get(depth, 1),
+                    start=start,
                 )
                 children = [self._commit(k, pending[cand[j]]) for j in decision.next]
                 children = [c for c in children if c is not None]
@@ -638,7 +647,10 @@ class Grounder:
                     )
                     self._new_working_node(k)
                     return
-        if fsm.conditioned_count >= cfg.max_node_trajectories:
+        evidence = fsm.stale and stats["positives"] >= cfg.min_positive_per_node
+        if fsm.conditioned_count >= cfg.max_node_trajectories or (
+            evidence and fsm.since_discovery >= cfg.max_stale_trajectories
+        ):
             self._event(
                 k,
                 "dead_end",

@@ -281,6 +281,7 @@ def next_states(
     completing_allowed: bool = True,
     continuing_allowed: bool = True,
     cover_size: int | None = None,
+    start: np.ndarray | None = None,
 ) -> NextDecision:
     """Decide which candidates come next to the working node (``next_rule``, module docstring).
 
@@ -289,8 +290,17 @@ def next_states(
     ``completing_allowed`` / ``continuing_allowed``: whether the task's word lengths allow a
     child at this depth to complete the task / to be followed by more subgoals.
     ``cover_size``: the largest cover tried when ``config.max_cover_size`` is None (the task's
-    branching at this depth; 3 when not given).
+    branching at this depth; 3 when not given). ``start``: the embedding of the working node's
+    own important state; a positive that ends at it (or has no step after the cut) ended where
+    the node was reached and says nothing about what comes next, so it is left out.
     """
+    if start is not None:
+        s_unit = _unit(np.asarray(start, dtype=np.float32)[None])[0]
+        trajectories = [
+            z for z in trajectories if len(z) > 1 and float(_unit(z[-1:])[0] @ s_unit) < similarity
+        ]
+    else:
+        trajectories = [z for z in trajectories if len(z) > 1]
     n_c = len(candidates)
     if n_c == 0 or not trajectories:
         return NextDecision([], False, 0.0)
