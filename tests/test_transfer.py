@@ -28,8 +28,8 @@ def grounded(tmp_path_factory):
     args += ["--max-steps", "30", "--config", str(config), "--steps", "30000"]
     result = runner.invoke(app, [*args, "--out", str(root / "base"), "--json"])
     summary = json.loads(result.stdout)
-    if not summary["unambiguous"]:
-        pytest.skip("the tiny base run did not ground a and b within its budget")
+    # Not a skip: a learner that stops grounding this tiny a;b is a regression to see.
+    assert summary["unambiguous"], "the tiny base run did not ground a and b within its budget"
     return root, summary
 
 

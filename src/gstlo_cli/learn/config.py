@@ -145,9 +145,9 @@ class LearnerConfig(ConfigFile):
     cut where they reach its state (``Grounder._borrowed_negatives``); False: only the node's
     own."""
     max_stale_trajectories: int = 400
-    """A working node with at least min_positive_per_node conditioned positives, no next state
-    and no new candidate in this many conditioned trajectories is given up on (before
-    max_node_trajectories)."""
+    """A working node other than v0 with at least min_positive_per_node conditioned positives,
+    candidates but no next state among them, and no new candidate in this many conditioned
+    trajectories is given up on (before max_node_trajectories)."""
     max_important_states: int | None = None
     """Size of S_I (and of the FF heads); None: number of task symbols + 2 (spare for mistakes)."""
     buffer_capacity_states: int = 300_000

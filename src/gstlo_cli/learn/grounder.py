@@ -37,9 +37,9 @@ Decisions where the paper is vague are documented on ``LearnerConfig`` fields an
   a new next state), has at least ``min_positive_per_node`` conditioned positives, and
   ``next_states`` names at least one child; it is joined to ``vT`` when at least
   ``leaf_fraction`` of the episodes that reached its state succeeded right there; it is given up
-  on (``dead_ends``) after ``max_node_trajectories`` conditioned trajectories, or sooner when it
-  has had enough positives and ``max_stale_trajectories`` trajectories brought no new candidate
-  while no next state could be chosen (waiting longer changes nothing the decision sees).
+  on (``dead_ends``) after ``max_node_trajectories`` conditioned trajectories, or sooner (not
+  ``v0``) when it has had enough positives and candidates, and ``max_stale_trajectories``
+  trajectories brought no new candidate while no next state could be chosen among them.
 - Negatives at a node: once ``pi_exp`` finishes the task from the working node every time, no
   conditioned failure is left to contrast with (a 9 x 9 run held 2,898 conditioned successes
   and 1 failure at its node, which was then given up on); failures stored for other nodes that
@@ -647,7 +647,12 @@ class Grounder:
                     )
                     self._new_working_node(k)
                     return
-        evidence = fsm.stale and stats["positives"] >= cfg.min_positive_per_node
+        evidence = (
+            node != "v0"
+            and fsm.stale
+            and stats["positives"] >= cfg.min_positive_per_node
+            and bool(fsm.discovered.get(node))
+        )
         if fsm.conditioned_count >= cfg.max_node_trajectories or (
             evidence and fsm.since_discovery >= cfg.max_stale_trajectories
         ):
