@@ -242,6 +242,7 @@ def test_a_cover_may_be_as_large_as_the_task_branching():
     trajs = [[0, 4, s, 5, E] for s in (A, B, C, D4)] * 3
     cands = (A, B, C, D4)
     assert decide(trajs, cands=cands).next == []  # no cover of at most 3 reaches 90 %
+    assert decide(trajs, cands=cands, cover_size=2).next == []  # never fewer than 3 either
     d = decide(trajs, cands=cands, cover_size=4)
     assert sorted(d.next) == [0, 1, 2, 3]
     # an int in the config fixes the size whatever the task says
@@ -295,3 +296,18 @@ def test_runs_that_end_where_the_node_was_reached_say_nothing():
     assert d.next == [0] and d.completing and d.coverage == 1.0
     d = next_states(cand, trajs, 0.9, cfg(), continuing_allowed=False)
     assert d.next == []  # only the empty cut is dropped: 7 of 10
+
+
+def test_a_cover_may_be_larger_than_the_task_branching():
+    # (a;b)|c at the node of a (state 0): the task language has only b after a (branching 1),
+    # but the runs end on b (B) or on c (C), which completes the task whatever came before.
+    trajs = [[0, 4, B], [0, 5, 6, B], [0, 4, C], [0, B]] * 3
+    d = next_states(
+        onehot([B, C]),
+        [onehot(t) for t in trajs],
+        0.9,
+        cfg(),
+        continuing_allowed=False,
+        cover_size=1,
+    )
+    assert sorted(d.next) == [0, 1] and d.completing

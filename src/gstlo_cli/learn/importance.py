@@ -43,7 +43,10 @@ Decisions (the paper is silent or the probe of DESIGN.md section 5 showed a need
   such runs kept every cover below ``coverage`` and the node was given up on.
 - ``max_cover_size`` (default None): the largest set tried as a cover; None takes the task's
   branching at the node's depth (the most next symbols any prefix of that length has in the
-  task language; 6 at ``v0`` of ``(f|a|d)&(b|g|c;e)``), an int fixes it for every node.
+  task language; 6 at ``v0`` of ``(f|a|d)&(b|g|c;e)``) but never fewer than ``MIN_COVER_SIZE``
+  = 3, since a node may be followed, as the runs observe it, by a symbol of another branch
+  (after ``a`` in ``(a;b)|c`` the runs end on ``b`` or on ``c``, though the task language has
+  only ``b`` there); an int fixes it for every node.
 - ``gamma`` (default 0.99): the paper gives none for eq. 5.
 """
 
@@ -94,7 +97,8 @@ class ImportanceConfig:
     coverage: float = 0.9
     """Fraction of positive trajectories a "cover" set must reach before their final state."""
     max_cover_size: int | None = None
-    """Largest candidate set tried as a cover; None: the task's branching at the node's depth."""
+    """Largest candidate set tried as a cover; None: the task's branching at the node's depth,
+    at least ``MIN_COVER_SIZE``."""
     peak_fraction: float = 0.5
     """A candidate must be a local maximum of L_omega along the positive trajectories in at
     least this fraction of its visits (module docstring); 0 turns the test off."""
@@ -289,10 +293,11 @@ def next_states(
     positive trajectories conditioned on the working node, cut where its state was reached.
     ``completing_allowed`` / ``continuing_allowed``: whether the task's word lengths allow a
     child at this depth to complete the task / to be followed by more subgoals.
-    ``cover_size``: the largest cover tried when ``config.max_cover_size`` is None (the task's
-    branching at this depth; 3 when not given). ``start``: the embedding of the working node's
-    own important state; a positive that ends at it (or has no step after the cut) ended where
-    the node was reached and says nothing about what comes next, so it is left out.
+    ``cover_size``: the task's branching at this depth; the largest cover tried when
+    ``config.max_cover_size`` is None is the larger of it and ``MIN_COVER_SIZE``. ``start``: the
+    embedding of the working node's own important state; a positive that ends at it (or has no
+    step after the cut) ended where the node was reached and says nothing about what comes
+    next, so it is left out.
     """
     if start is not None:
         s_unit = _unit(np.asarray(start, dtype=np.float32)[None])[0]
@@ -331,7 +336,7 @@ def next_states(
         if not keep.any():
             return NextDecision([], False, 0.0)
         first, last, at_end, present = first[keep], last[keep], at_end[keep], present[keep]
-    largest = config.max_cover_size or cover_size or 3
+    largest = config.max_cover_size or max(MIN_COVER_SIZE, cover_size or 0)
     largest = min(int(largest), n_c)
     # A positive "ends on" a candidate only when it met no candidate on the way: b ends the
     # a;b runs of (a;b)|c, but only after a, so b does not complete the task from here.
@@ -391,6 +396,9 @@ def _with_completing_rest(
             completing = True
     return NextDecision(chosen, completing, coverage)
 
+
+MIN_COVER_SIZE = 3
+"""The smallest "largest cover" when it follows the task's branching (module docstring)."""
 
 MAX_TIED_COVERS = 64
 """``_earliest`` compares covers pairwise: beyond this many, only the best covering are compared."""
