@@ -21,6 +21,11 @@ Decisions (the paper is silent or the probe of DESIGN.md section 5 showed a need
   come *before* the subgoal on the way to it (and the subgoal that completes the task is the
   final state, which a cover does not count), the cover rule chose them (the 9 x 9 run of
   ``(f|a|d)&(b|g|c;e)`` expanded ``v0`` into two cells next to ``e``).
+- Tried and not kept: making every state on which two positives ended a candidate, whatever
+  ``L_omega`` gives it (the success bit says the task was completed there, while eq. 5 may
+  credit the cell before it more: 0.997 against 0.0 for ``c`` in a 7 x 7 run of ``(a;b)|c``).
+  It made ``v0`` expand into the final states before ``L_omega`` had found the first subgoal
+  (``b`` of ``a;b`` looked like a first subgoal), on the tiny ``a;b`` world as well.
 - Which candidates come *next* to the working node (``next_rule``):
   ``"cover"`` (default): a minimal set of candidates such that (at least ``coverage`` of) the
   positive trajectories visit one of them before their final state; among equally small sets,
