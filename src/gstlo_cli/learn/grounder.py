@@ -902,7 +902,8 @@ class Grounder:
 
 def branching_by_depth(words: Any) -> dict[int, int]:
     """Depth -> the most distinct next symbols any prefix of that length has among ``words``
-    (the task language): the largest cover ``next_states`` tries at a node of that depth."""
+    (the task language): ``next_states`` tries covers that large at a node of that depth (and
+    never smaller than ``importance.MIN_COVER_SIZE``)."""
     following: dict[tuple[str, ...], set[str]] = {}
     for w in words:
         for i in range(len(w)):
