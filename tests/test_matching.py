@@ -148,3 +148,24 @@ def test_word_monitor_agrees_with_the_trace_monitor():
             trace = [[]] + [[x] for x in word]
             at = first_completion(fsm, trace)
             assert task.run(word)[1] == (None if at is None else at - 1)
+
+
+def test_following_stays_cheap_on_a_seven_symbol_and_task_and_says_when_it_guesses():
+    """The search behind ``following`` is bounded; where it runs out it takes the symbol as
+    observable (a looser upper bound, never a lost labeling) and says so."""
+    import time
+
+    from gstlo_cli.ground import matching
+    from gstlo_cli.ground.matching import _Task
+
+    task = _Task(compile_fsm("c&((e;d)|(a;g))&(b;f)"))
+    start = time.perf_counter()
+    for prefix in [(), ("c",), ("e",), ("c", "e"), ("b", "f"), ("a", "c")]:
+        got = task.following(prefix)
+        assert task.minimal_following.get(prefix, frozenset()) <= got
+    assert time.perf_counter() - start < 60
+    assert task.budget_hit
+    # a short task never needs the bound
+    small = _Task(compile_fsm("(a;b)|c"))
+    assert small.following(("a",)) == {"b", "c"} and not small.budget_hit
+    assert matching.EXTENDS_BUDGET > 0

@@ -208,6 +208,7 @@ class Session:
             "important_states": len(g.S_I),
             "labelings_fitting": len(matching.labelings),
             "matching_exact": matching.exact,
+            "matching_approximate": matching.approximate,
             "rebuilt_complete": matching.complete,
             "named": len(named),
             "symbols": len(all_symbols),

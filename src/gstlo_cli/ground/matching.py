@@ -28,6 +28,7 @@ apart) goes away. Every fitting labeling is returned; nothing is guessed.
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -39,6 +40,10 @@ END = None  # the "next symbol" that stands for reaching vT
 
 #: Stop the search after this many fitting labelings (reported as truncated).
 MAX_LABELINGS = 10_000
+
+#: Words ``_Task._extends`` may try for one symbol after one prefix before it takes the
+#: symbol as observable there (reported as ``Matching.approximate``).
+EXTENDS_BUDGET = 500
 
 
 @dataclass(frozen=True)
@@ -64,6 +69,13 @@ class _Task:
     The exact reading asks each fully discovered node for at least the task language's next
     symbols (where its path is a prefix of a task word) and at most the observable ones; the
     weaker reading only for at most the observable ones.
+
+    Deciding "``x`` may follow ``P``" is a search over continuations that can grow
+    exponentially when ``x`` may *not* follow (every progressing word of a 7-symbol ``&`` task
+    is tried); a 9 x 9 run of ``c&((e;d)|(a;g))&(b;f)`` spent over 16 minutes in one
+    evaluation. After ``EXTENDS_BUDGET`` words for one ``(P, x)`` the search stops and takes
+    ``x`` as observable after ``P``: the upper bound on a node's children becomes looser (more
+    labelings may fit, never fewer), and ``budget_hit`` says so (``Matching.approximate``).
     """
 
     def __init__(self, fsm: nx.DiGraph) -> None:
@@ -80,6 +92,9 @@ class _Task:
         self._runs: dict[tuple[str, ...], tuple[frozenset, int | None]] = {(): (self._start, None)}
         self._following: dict[tuple[str, ...], frozenset] = {}
         self._member: dict[tuple[str, ...], bool] = {(): True}
+        self._left = EXTENDS_BUDGET
+        self.budget_hit = False
+        """Some ``following`` answer was taken as observable when its search ran out."""
 
     # -- the word-level monitor (one-symbol states; empty states between them change nothing)
 
@@ -117,7 +132,12 @@ class _Task:
         return not any(self._completes(prefix + rest[:i] + rest[i + 1 :]) for i in range(len(rest)))
 
     def _extends(self, prefix: tuple[str, ...], rest: tuple[str, ...]) -> bool:
-        """Some completion ``prefix + rest + v`` needs every letter after ``prefix``."""
+        """Some completion ``prefix + rest + v`` needs every letter after ``prefix`` (or the
+        search for it ran out of ``EXTENDS_BUDGET``: see the class docstring)."""
+        self._left -= 1
+        if self._left < 0:
+            self.budget_hit = True
+            return True
         word = prefix + rest
         armed, done_at = self.run(word)
         if done_at is not None:
@@ -144,7 +164,11 @@ class _Task:
                 for x in self.symbols:
                     if prefix and x == prefix[-1]:
                         continue
+                    if x in self.minimal_following.get(prefix, ()):
+                        nxt.add(x)  # a task word goes on with x: every letter of it is needed
+                        continue
                     after, done = self._step(armed, x)
+                    self._left = EXTENDS_BUDGET
                     if (done or after != armed) and self._extends(prefix, (x,)):
                         nxt.add(x)
                 got = frozenset(nxt)
@@ -202,6 +226,8 @@ class Matching:
     exact: bool = True
     """False when only the weaker reading (children a subset of what may come next) fits."""
     truncated: bool = False
+    approximate: bool = False
+    """Some "may follow" answer was taken as true when its search ran out (``_Task``)."""
     scores: list[float] = field(default_factory=list)
     """Agreement with the stored trajectories per labeling (see ``rank``), when known."""
 
@@ -262,7 +288,7 @@ def match(
             return result
         return match(rebuilt, tasks, exact_children=False, max_labelings=max_labelings)
 
-    views = [_Task(t) for t in tasks]
+    views = [_task_of(t) for t in tasks]
     trees = [_tree_view(g, f) for g, f in rebuilt]
     complete = all(
         not (set(f) | {n for n, d in g.nodes(data=True) if d.get("frontier")}) for g, f in rebuilt
@@ -330,7 +356,20 @@ def match(
         complete=complete,
         exact=bool(exact_children),
         truncated=truncated,
+        approximate=any(v.budget_hit for v in views),
     )
+
+
+_TASKS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _task_of(fsm: nx.DiGraph) -> _Task:
+    """The ``_Task`` of a task FSM, kept while the FSM lives: its lazily grown tree and caches
+    serve every later matching against the same FSM (a run matches at every metrics step)."""
+    view = _TASKS.get(fsm)
+    if view is None:
+        view = _TASKS[fsm] = _Task(fsm)
+    return view
 
 
 def trajectory_agreement(
