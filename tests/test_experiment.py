@@ -201,3 +201,67 @@ def test_process_pool_and_ray_run_the_same_grid(tmp_path):
     ):
         assert a["env_steps"] == b["env_steps"] == 200
         assert a["success_rate"] == b["success_rate"]  # same seeds, same episodes
+
+
+def _children(pid: int) -> list[int]:
+    """Live worker processes (multiprocessing spawn) whose parent is ``pid``."""
+    out = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+            cmd = (entry / "cmdline").read_bytes()
+        except OSError:
+            continue
+        ppid = int(stat.rsplit(")", 1)[1].split()[1])
+        state = stat.rsplit(")", 1)[1].split()[0]
+        if ppid == pid and b"spawn_main" in cmd and state != "Z":
+            out.append(int(entry.name))
+    return out
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="reads the process table from /proc")
+def test_sigterm_stops_the_worker_processes_too(tmp_path):
+    """SIGTERM to ``gstlo experiment --workers 2`` stops its workers (they would otherwise run
+    on, writing into the run directories) and says how to resume."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    args = [sys.executable, "-m", "gstlo_cli", "experiment", "--env", "letter", "--size", "5"]
+    args += ["--letters", "2", "--methods", "naive-ppo", "--tasks", "1", "--seeds", "2"]
+    args += ["--steps", "5000000", "--envs", "4", "--subgoals", "2", "--workers", "2"]
+    proc = subprocess.Popen(
+        [*args, "--out", str(tmp_path / "exp")],
+        cwd=tmp_path,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 120
+        while len(_children(proc.pid)) < 2:
+            assert proc.poll() is None, proc.communicate()
+            assert time.monotonic() < deadline, "the workers never started"
+            time.sleep(0.2)
+        workers = _children(proc.pid)
+        time.sleep(2)  # let them get into their runs
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert "interrupted" in err and "resumes" in err
+    time.sleep(0.5)
+    alive = [w for w in workers if Path(f"/proc/{w}").exists() and "Z" not in _state(w)]
+    assert not alive, f"workers {alive} still run"
+
+
+def _state(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return "Z"

@@ -17,6 +17,8 @@ import typer
 from gstlo_cli.cli.app import app
 from gstlo_cli.cli.common import EXIT_FAILED, EXIT_OK, console, err_console, fail, print_json
 
+EXIT_INTERRUPTED = 130  # the shell's code for a run stopped by a signal (128 + SIGINT)
+
 
 @app.command("experiment")
 def experiment_command(
@@ -236,3 +238,10 @@ def _run(ex, exp, cells, workers, ray, out, quiet):
             return ex.run_grid(cells, workers=workers, ray_address=ray, on_result=on_result)
         except RuntimeError as exc:
             fail(str(exc))
+        except KeyboardInterrupt:
+            err_console.print(
+                "interrupted: finished runs are kept; the same command resumes the others "
+                "from their last checkpoints",
+                markup=False,
+            )
+            raise typer.Exit(EXIT_INTERRUPTED) from None

@@ -27,9 +27,12 @@ that metric.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import io
+import signal
+import threading
 import time
 import traceback
 from collections.abc import Callable, Sequence
@@ -358,22 +361,52 @@ def run_grid(
     import multiprocessing as mp
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
-    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
-        in_flight = set()
-        while pending or in_flight:
-            while pending and len(in_flight) < workers:
-                cell = pending.pop(0)
-                in_flight.add(pool.submit(run_cell, cell))
-                counts["running"] += 1
-                if on_result is not None:
-                    on_result({"cell": cell.label, "status": "started"}, dict(counts))
-            finished, in_flight = wait(in_flight, return_when=FIRST_COMPLETED)
-            for fut in finished:
-                try:
-                    record(fut.result())
-                except Exception as exc:  # the worker process itself died
-                    record({"cell": "?", "status": "failed", "error": f"worker died: {exc}"})
+    with (
+        _sigterm_as_interrupt(),
+        ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool,
+    ):
+        try:
+            in_flight = set()
+            while pending or in_flight:
+                while pending and len(in_flight) < workers:
+                    cell = pending.pop(0)
+                    in_flight.add(pool.submit(run_cell, cell))
+                    counts["running"] += 1
+                    if on_result is not None:
+                        on_result({"cell": cell.label, "status": "started"}, dict(counts))
+                finished, in_flight = wait(in_flight, return_when=FIRST_COMPLETED)
+                for fut in finished:
+                    try:
+                        record(fut.result())
+                    except Exception as exc:  # the worker process itself died
+                        record({"cell": "?", "status": "failed", "error": f"worker died: {exc}"})
+        except BaseException:
+            # Interrupted (Ctrl-C, or SIGTERM, which would otherwise leave the workers running
+            # on, still writing into the run directories): stop them; every cell resumes from
+            # its last checkpoint on the next run of the same command.
+            for proc in list(getattr(pool, "_processes", {}).values()):
+                proc.terminate()
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
     return results
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Any:
+    """SIGTERM raises KeyboardInterrupt in the main thread while the block runs (elsewhere,
+    where no handler can be set, nothing changes)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _run_ray(pending, workers, address, counts, record, on_result) -> None:
