@@ -63,7 +63,8 @@ class _Task:
     that met ``a`` first may still complete on ``c``, so the node of ``a`` has children ``b``
     and ``c``. Precisely, ``x`` may follow a path ``P`` (not yet complete) when some completion
     ``P x v`` needs every one of its letters after ``P``: removing any of them from ``x v``
-    leaves a word that never completes. Words are sequences of one-symbol states (what a
+    leaves a word that never completes; and every symbol that comes next in a task word may
+    follow too (the exact reading below asks for those). Words are sequences of one-symbol states (what a
     rebuilt path means), run through the task's monitor.
 
     The exact reading asks each fully discovered node for at least the task language's next
@@ -165,7 +166,9 @@ class _Task:
                     if prefix and x == prefix[-1]:
                         continue
                     if x in self.minimal_following.get(prefix, ()):
-                        nxt.add(x)  # a task word goes on with x: every letter of it is needed
+                        # x is next in a task word: the exact reading asks for it there, so
+                        # it may follow whatever the search below would say
+                        nxt.add(x)
                         continue
                     after, done = self._step(armed, x)
                     self._left = EXTENDS_BUDGET
@@ -365,7 +368,8 @@ _TASKS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 def _task_of(fsm: nx.DiGraph) -> _Task:
     """The ``_Task`` of a task FSM, kept while the FSM lives: its lazily grown tree and caches
-    serve every later matching against the same FSM (a run matches at every metrics step)."""
+    serve every later matching against the same FSM (a run matches at every metrics step).
+    Task FSMs are not changed after compiling; a changed graph would need a new one."""
     view = _TASKS.get(fsm)
     if view is None:
         view = _TASKS[fsm] = _Task(fsm)
