@@ -64,8 +64,8 @@ class _Task:
     and ``c``. Precisely, ``x`` may follow a path ``P`` (not yet complete) when some completion
     ``P x v`` needs every one of its letters after ``P``: removing any of them from ``x v``
     leaves a word that never completes; and every symbol that comes next in a task word may
-    follow too (the exact reading below asks for those). Words are sequences of one-symbol states (what a
-    rebuilt path means), run through the task's monitor.
+    follow too (the exact reading below asks for those). Words are sequences of one-symbol
+    states (what a rebuilt path means), run through the task's monitor.
 
     The exact reading asks each fully discovered node for at least the task language's next
     symbols (where its path is a prefix of a task word) and at most the observable ones; the
