@@ -559,9 +559,6 @@ class Grounder:
         fsm = self.rebuilt[k]
         node = fsm.working_node
         pos_all = self.positive.select(task=k, node=node, conditioned=True)
-        neg_all = self.negative.select(task=k, node=node, conditioned=True)
-        if cfg.borrow_negatives and len(neg_all) < icfg.min_positive:
-            neg_all = neg_all + self._borrowed_negatives(k, node)
         stats = self._node_stats[k]
         depth = fsm.depth(node) if node != "v0" else 0
         start = self._si_emb[int(fsm.graph.nodes[node]["state"])] if node != "v0" else None
@@ -576,7 +573,12 @@ class Grounder:
             fsm.close_as_leaf(self.rng)
             self._new_working_node(k)
             return
-        if len(pos_all) >= icfg.min_positive and neg_all:
+        neg_all: list[Trajectory] = []
+        if len(pos_all) >= icfg.min_positive:
+            neg_all = self.negative.select(task=k, node=node, conditioned=True)
+            if cfg.borrow_negatives and len(neg_all) < icfg.min_positive:
+                neg_all = neg_all + self._borrowed_negatives(k, node)
+        if neg_all:
             pos = choose(pos_all, icfg.max_trajectories, self.rng)
             neg = choose(neg_all, icfg.max_trajectories, self.rng)
             table, table_src, ids = self._table(pos + neg)

@@ -66,7 +66,7 @@ import torch
 from torch import nn
 
 from gstlo_cli.learn.networks import mlp
-from gstlo_cli.learn.pre_fr import _unit
+from gstlo_cli.learn.pre_fr import _unit, visits
 
 NextRule = Literal["cover", "importance"]
 DiscountBy = Literal["time", "position"]
@@ -304,13 +304,11 @@ def next_states(
     step after the cut) ended where the node was reached and says nothing about what comes
     next, so it is left out.
     """
-    if start is not None:
-        s_unit = _unit(np.asarray(start, dtype=np.float32)[None])[0]
-        trajectories = [
-            z for z in trajectories if len(z) > 1 and float(_unit(z[-1:])[0] @ s_unit) < similarity
-        ]
-    else:
-        trajectories = [z for z in trajectories if len(z) > 1]
+    trajectories = [
+        z
+        for z in trajectories
+        if len(z) > 1 and (start is None or not visits(z[-1:], start, similarity).size)
+    ]
     n_c = len(candidates)
     if n_c == 0 or not trajectories:
         return NextDecision([], False, 0.0)
