@@ -203,6 +203,15 @@ def test_process_pool_and_ray_run_the_same_grid(tmp_path):
         assert a["success_rate"] == b["success_rate"]  # same seeds, same episodes
 
 
+def _stat(pid: int) -> tuple[str, int]:
+    """(state letter, parent pid) of a process from /proc; ("Z", 0) once it is gone."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return "Z", 0
+    return fields[0], int(fields[1])
+
+
 def _children(pid: int) -> list[int]:
     """Live worker processes (multiprocessing spawn) whose parent is ``pid``."""
     out = []
@@ -210,12 +219,10 @@ def _children(pid: int) -> list[int]:
         if not entry.name.isdigit():
             continue
         try:
-            stat = (entry / "stat").read_text()
             cmd = (entry / "cmdline").read_bytes()
         except OSError:
             continue
-        ppid = int(stat.rsplit(")", 1)[1].split()[1])
-        state = stat.rsplit(")", 1)[1].split()[0]
+        state, ppid = _stat(int(entry.name))
         if ppid == pid and b"spawn_main" in cmd and state != "Z":
             out.append(int(entry.name))
     return out
@@ -256,12 +263,5 @@ def test_sigterm_stops_the_worker_processes_too(tmp_path):
     assert proc.returncode == 130, err
     assert "interrupted" in err and "resumes" in err
     time.sleep(0.5)
-    alive = [w for w in workers if Path(f"/proc/{w}").exists() and "Z" not in _state(w)]
+    alive = [w for w in workers if _stat(w)[0] != "Z"]
     assert not alive, f"workers {alive} still run"
-
-
-def _state(pid: int) -> str:
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return "Z"
