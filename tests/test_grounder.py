@@ -318,3 +318,54 @@ def test_borrowed_negatives_pass_the_path_in_order():
     at_v0 = g._borrowed_negatives(0, "v0")
     assert [t.cond_index for t in at_v0] == [0, 0]
     assert {t.node for t in at_v0} == {"n2"}
+
+
+def test_a_reopened_node_rewards_and_keeps_only_successes_that_avoid_its_children():
+    """(a;b)|c with a tree that holds only v0 -> c -> vT: v0 is reopened (the task has two next
+    symbols there), pi_exp is re-initialised, and from then on a success that steps on c is
+    neither rewarded nor a positive of v0; one through a;b is both."""
+    from gstlo_cli.learn.grounder import ImportantState
+    from gstlo_cli.learn.representation import RepresentationConfig
+
+    torch.set_num_threads(1)
+    letters = {"a": (0, 0), "b": (2, 3), "c": (4, 1)}
+    task = "(a;b)|c"
+    env = TinyLetterVec(8, task, letters)
+    cfg = small_ppo(small_config(representation=RepresentationConfig(kind="pixels")))
+    cfg.similarity = 0.9999
+    g = Grounder(env, [task], cfg, seed=0)
+    env.pos[0] = letters["c"]
+    g.S_I.append(ImportantState(0, env._obs()[0], 0, 0, 0, "v0", 0))
+    g._refresh_si()
+    fsm = g.rebuilt[0]
+    rng = np.random.default_rng(0)
+    fsm.expand([0], rng)
+    fsm.close_as_leaf(rng)
+    assert fsm.done
+    before = [p.detach().clone() for p in g.explorers[0].policy.parameters()]
+    g._new_working_node(0)
+    assert fsm.working_node == "v0" and fsm.reopened == {"v0": [0]}
+    assert g.log[-2]["event"] == "reopened" and g.log[-2]["nodes"] == ["v0"]
+    ppo = g.explorers[0]
+    assert ppo.n_resets == 1
+    assert any(not torch.equal(a, b) for a, b in zip(before, ppo.policy.parameters()))
+    rewards = []
+    record = ppo.record
+
+    def spy(obs, act, rew, *rest):
+        rewards.append(rew.copy())
+        return record(obs, act, rew, *rest)
+
+    ppo.record = spy
+    g.run(3000)
+    c_obs = g.S_I[0].obs
+    stored = [t for t in list(g.positive) + list(g.negative) if t.node == "v0"]
+    on_c = [t for t in stored if t.success and (t.obs == c_obs).all(axis=(1, 2, 3)).any()]
+    via_ab = [t for t in stored if t.success and all(t is not u for u in on_c)]
+    assert on_c and via_ab
+    assert not any(t.novel for t in on_c) and all(t.novel for t in via_ab)
+    # rewards: as many rewarded steps as successes that avoided c (episodes still running
+    # at the end are not stored yet, so at most one per environment more)
+    n_rewarded = int(sum((r > 0).sum() for r in rewards))
+    assert len(via_ab) <= n_rewarded <= len(via_ab) + env.num_envs
+    assert g._node_stats[0]["positives"] <= len(via_ab)

@@ -311,3 +311,29 @@ def test_a_cover_may_be_larger_than_the_task_branching():
         cover_size=1,
     )
     assert sorted(d.next) == [0, 1] and d.completing
+
+
+def test_cells_right_before_a_completing_letter_are_no_continuing_children():
+    # v0 of (g&e|d&b)&a&c|f: the successes end on f (F) and step onto it from one of its
+    # neighbours X = 4 or Y = 5, which eq. 5 made important too. {X, Y} passes on the way in
+    # every run and would be chosen as continuing children; but the long branch needs 3 more
+    # letters after its first, and no run goes on for 3 steps after X or Y.
+    F, X, Y = 8, 4, 5
+    trajs = [[0, 6, X, F], [0, 7, 6, Y, F], [0, X, F], [0, 6, Y, F], [0, 7, X, F]] * 2
+    cands = onehot([F, X, Y])
+    runs = [onehot(t) for t in trajs]
+    d = next_states(cands, runs, 0.9, cfg(), rest=3)
+    assert d.next == [0] and d.completing and d.coverage == 1.0
+    # rest = 1 (or the rule off) keeps the old reading: X and Y cover every run on the way
+    old = next_states(cands, runs, 0.9, cfg(), rest=1)
+    off = next_states(cands, runs, 0.9, cfg(room_for_rest=False), rest=3)
+    assert sorted(old.next) == sorted(off.next) and {1, 2} <= set(old.next)
+
+
+def test_a_subgoal_with_room_for_the_rest_still_counts():
+    # a;b;c|f at v0 (rest = 2 after a): runs through a go on for 2 steps or more, so a stays a
+    # continuing child; one that met a only right before ending (a, then f) does not count.
+    F = 8
+    trajs = [[0, A, 4, B, C], [0, 5, A, B, C], [0, A, 6, 7, B, C]] * 3 + [[0, 4, A, F]]
+    d = next_states(onehot([A, F]), [onehot(t) for t in trajs], 0.9, cfg(), rest=2)
+    assert d.next == [0] and d.coverage == 0.9

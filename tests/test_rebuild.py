@@ -8,7 +8,8 @@ import networkx as nx
 import numpy as np
 import pytest
 
-from gstlo_cli.learn.rebuild import RebuiltFSM
+from gstlo_cli.learn.rebuild import RebuiltFSM, prefix_shape
+from gstlo_cli.tl import compile_fsm, language
 
 
 def test_starts_at_v0_with_compiled_fsm_layout():
@@ -91,3 +92,59 @@ def test_json_and_dot_export_round_trip():
     )
     dot = r.to_dot()
     assert dot.startswith("digraph") and '"v0" -> "n1"' in dot and "style=dashed" in dot
+
+
+def _shape(formula: str):
+    return prefix_shape(language(compile_fsm(formula), satisfiable_only=True))
+
+
+def test_prefix_shape_counts_next_symbols_and_endings():
+    # (g&e|d&b)&a&c|f: v0 has 7 next symbols; after f the word ends, after g comes e (the
+    # operands of & follow one another), after a or c one of 5 (g, e, d, b and the other)
+    shape = _shape("(g&e|d&b)&a&c|f")
+    assert shape[0] == [(7, False)]
+    assert (0, True) in shape[1] and {n for n, _ in shape[1]} == {0, 1, 5}
+    assert {n for n, ends in shape[4]} == {0} and all(ends for _, ends in shape[4])
+    # renaming the symbols changes nothing
+    assert sorted(_shape("a;(b|c)")[1]) == sorted(_shape("x;(y|z)")[1]) == [(2, False)]
+
+
+def test_a_tree_that_took_one_branch_only_is_incomplete_where_it_branches():
+    rng = np.random.default_rng(0)
+    shape = _shape("(g&e|d&b)&a&c|f")
+    r = RebuiltFSM(1)
+    (n1,) = r.expand([0], rng)  # every success took f
+    r.close_as_leaf(rng)
+    assert r.done
+    # v0 has 1 child where the task has 7; the leaf f stands for the ending prefix "f"
+    assert r.incomplete_nodes(shape) == ["v0"]
+    r.reopen(["v0"], rng)
+    assert r.working_node == "v0" and r.reopened == {"v0": [0]} and not r.done
+    assert r.children("v0") == [n1]
+    # a reopened node that finds nothing more is closed again, keeps its child, is no dead end
+    r.close_dead_end(rng)
+    assert r.done and r.dead_ends == [] and r.children("v0") == [n1]
+    assert r.incomplete_nodes(shape) == []  # reopened once only
+    back = RebuiltFSM.from_json(json.loads(r.dumps()))
+    assert back.reopened == {"v0": [0]}
+
+
+def test_complete_trees_and_dead_ends_are_not_reopened():
+    rng = np.random.default_rng(0)
+    shape = _shape("a;(b|c)")
+    r = RebuiltFSM(1)
+    (a,) = r.expand([0], rng)
+    r.expand([1, 2], rng)
+    while not r.done:
+        r.close_as_leaf(rng)
+    assert r.incomplete_nodes(shape) == []
+    # a node with one child where the task has two after a is incomplete; a dead end is not
+    r2 = RebuiltFSM(1)
+    r2.expand([0], rng)
+    r2.expand([1], rng)
+    r2.close_dead_end(rng)
+    assert r2.done and r2.incomplete_nodes(shape) == ["n1"]
+    r3 = RebuiltFSM(1)
+    r3.expand([0], rng)
+    r3.close_dead_end(rng)
+    assert r3.incomplete_nodes(shape) == []

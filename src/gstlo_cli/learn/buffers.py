@@ -45,6 +45,9 @@ class Trajectory:
     """Grounder-wide episode number (the observer's key together with a step index)."""
     stage_indices: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     """int64 [len(path)]: index in ``obs`` where each important state of the path was reached."""
+    novel: bool = False
+    """Collected at a reopened node (``RebuiltFSM.reopen``) and, after reaching the node's
+    state, it visited none of the node's children known then."""
 
     def __post_init__(self) -> None:
         if self.obs.ndim != 4 or self.obs.dtype != np.uint8:
@@ -80,6 +83,7 @@ class Trajectory:
             "cond_index": int(self.cond_index),
             "episode_id": int(self.episode_id),
             "stage_indices": self.stage_indices,
+            "novel": bool(self.novel),
         }
 
     @classmethod
@@ -93,6 +97,7 @@ class Trajectory:
             cond_index=int(d["cond_index"]),
             episode_id=int(d["episode_id"]),
             stage_indices=np.asarray(d["stage_indices"], dtype=np.int64),
+            novel=bool(d.get("novel", False)),
         )
 
 

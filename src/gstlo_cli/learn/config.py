@@ -148,6 +148,15 @@ class LearnerConfig(ConfigFile):
     """A working node other than v0 with at least min_positive_per_node conditioned positives,
     candidates but no next state among them, and no new candidate in this many conditioned
     trajectories is given up on (before max_node_trajectories)."""
+    reopen_incomplete: bool = True
+    """Once every task's tree is closed, put back into the frontier (once) each node with fewer
+    children than the task language's shape allows at its depth (``RebuiltFSM.incomplete_nodes``:
+    a branch pi_exp never took, e.g. the long branch of ``(g&e|d&b)&a&c|f`` after every success
+    took ``f``). At a reopened node pi_exp is rewarded only for successes that avoid the
+    node's known children, and only those successes are positives of eq. 5 (paper silent)."""
+    reopen_reset_policy: bool = True
+    """Re-initialise pi_exp when a node is reopened (the old policy heads straight for the
+    known children); False keeps training the old one on the new reward."""
     max_important_states: int | None = None
     """Size of S_I (and of the FF heads); None: number of task symbols + 2 (spare for mistakes)."""
     buffer_capacity_states: int = 300_000

@@ -389,10 +389,12 @@ class RecurrentPPO:
         self.n_actions = int(n_actions)
         self.device = torch.device(device)
         self._gen = generator(seed)
+        self._seed = seed
         self.policy = seeded(self._build_policy, seed)
         self.optimizer = adam(self.policy.parameters(), config.lr, self.device, config.adam_eps)
         self.store = RolloutStore()
         self.n_updates = 0
+        self.n_resets = 0
         # CNN embeddings of the observations acted on since the policy last changed.
         self._enc_cache = ObsCache()
 
@@ -543,6 +545,17 @@ class RecurrentPPO:
         """Drop the stored rollout (e.g. when the environments are reset out of turn)."""
         self.store.clear()
         self._enc_cache.clear()
+
+    def reset(self) -> None:
+        """Fresh policy weights and optimiser, empty rollout (seeded by the construction seed
+        and the number of resets, so a run stays reproducible)."""
+        self.n_resets += 1
+        seed = None if self._seed is None else int(self._seed) + 7919 * self.n_resets
+        self.policy = seeded(self._build_policy, seed)
+        self.optimizer = adam(
+            self.policy.parameters(), self.config.lr, self.device, self.config.adam_eps
+        )
+        self.clear()
 
     # -- training ----------------------------------------------------------------------------
 
@@ -734,6 +747,7 @@ class RecurrentPPO:
             "policy": self.policy.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "n_updates": torch.tensor(self.n_updates, dtype=torch.int64),
+            "n_resets": torch.tensor(self.n_resets, dtype=torch.int64),
             "generator": self._gen.get_state(),
         }
         if include_rollout and len(self.store):
@@ -750,6 +764,7 @@ class RecurrentPPO:
         self.policy.load_state_dict(state["policy"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.n_updates = int(state["n_updates"])
+        self.n_resets = int(state.get("n_resets", 0))
         self._gen.set_state(state["generator"])
         self.store.clear()
         if "rollout" in state:

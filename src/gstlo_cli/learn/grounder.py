@@ -77,7 +77,7 @@ from gstlo_cli.learn.importance import (
     select_candidates,
 )
 from gstlo_cli.learn.pre_fr import pre_fr
-from gstlo_cli.learn.rebuild import RebuiltFSM
+from gstlo_cli.learn.rebuild import RebuiltFSM, prefix_shape
 from gstlo_cli.learn.representation import Representation, unique_rows
 
 MetricsHook = Callable[[dict[str, Any]], None]
@@ -144,6 +144,7 @@ class _TaskRun:
         self.stage_steps = np.zeros(n, dtype=np.int64)
         self.stage_idx = np.full((n, max(max_depth, 1)), -1, dtype=np.int64)
         self.failed = np.zeros(n, dtype=bool)
+        self.touched = np.zeros(n, dtype=bool)
         self.cond_index = np.full(n, -1, dtype=np.int64)
         self.node = np.array(["v0"] * n, dtype=object)
         self.hidden: Any = None
@@ -203,6 +204,7 @@ class Grounder:
         words = [language(f) for f in self.task_fsms]
         self.word_lengths = [sorted({len(w) for w in ws}) for ws in words]
         self.branching = [branching_by_depth(ws) for ws in words]
+        self.shapes = [prefix_shape(ws) for ws in words]
         self.max_depth = max(max(w) for w in self.word_lengths)
         self.n_heads = cfg.max_important_states or len(self.symbols) + 2
 
@@ -398,6 +400,7 @@ class Grounder:
         run.stage_steps[mask] = 0
         run.stage_idx[mask] = -1
         run.failed[mask] = False
+        run.touched[mask] = False
         run.cond_index[mask] = 0 if not path else -1
         run.node[mask] = node
 
@@ -439,16 +442,19 @@ class Grounder:
         run.ep_act[rows, run.t] = actions
         run.t += 1
         run.ep_obs[rows, run.t] = reached
+        self._advance_stages(run, reached, guided if guides else None)
+        self._touch_known_children(k, run, reached)
         if ppo is not None:
+            # At a reopened node only the successes that avoided its known children count.
+            rewarded = success & ~run.touched
             ppo.record(
                 run.obs,
                 actions,
-                np.where(success, cfg.success_reward, 0.0).astype(np.float32),
+                np.where(rewarded, cfg.success_reward, 0.0).astype(np.float32),
                 ended,
                 explore,
                 extras,
             )
-        self._advance_stages(run, reached, guided if guides else None)
 
         new_ids = np.full(n, -1, dtype=np.int64)
         if ended.any():
@@ -488,10 +494,26 @@ class Grounder:
             late = idx[~hit][run.stage_steps[idx[~hit]] > cfg.stage_step_limit]
             run.failed[late] = True
 
+    def _touch_known_children(self, k: int, run: _TaskRun, reached: np.ndarray) -> None:
+        """At a reopened working node: mark the conditioned episodes whose state is one of the
+        node's children known at reopening (``run.touched``; cosine >= ``similarity``)."""
+        fsm = self.rebuilt[k]
+        node = fsm.working_node
+        if node is None or node not in fsm.reopened or not fsm.reopened[node]:
+            return
+        idx = np.flatnonzero((run.node == node) & (run.cond_index >= 0) & ~run.touched)
+        if not idx.size:
+            return
+        z = self.representation.embed_cached(reached[idx])
+        known = self._si_emb[fsm.reopened[node]]
+        run.touched[idx[(z @ known.T >= self.config.similarity).any(axis=1)]] = True
+
     def _finish(self, k: int, run: _TaskRun, i: int, success: bool) -> None:
         t = int(run.t[i])
         cond = int(run.cond_index[i])
         plen = int(run.path_len[i])
+        fsm = self.rebuilt[k]
+        reopened = str(run.node[i]) in fsm.reopened
         traj = Trajectory(
             obs=run.ep_obs[i, : t + 1].copy(),
             actions=run.ep_act[i, :t].copy(),
@@ -501,16 +523,16 @@ class Grounder:
             cond_index=cond,
             episode_id=int(run.episode_ids[i]),
             stage_indices=run.stage_idx[i, :plen].copy(),
+            novel=reopened and cond >= 0 and not bool(run.touched[i]),
         )
         (self.positive if success else self.negative).add(traj)
         self.episodes += 1
         self._since_round += 1
         self._recent[k].append(success)
-        fsm = self.rebuilt[k]
         if traj.node == fsm.working_node and traj.conditioned:
             fsm.record_trajectories(1)
             stats = self._node_stats[k]
-            stats["positives"] += int(success)
+            stats["positives"] += int(success and (traj.novel or not reopened))
             if plen > 0:
                 stats["arrivals"] += 1
                 # Success right at the node's state: at arrival, or at a state that arrival
@@ -559,12 +581,17 @@ class Grounder:
         fsm = self.rebuilt[k]
         node = fsm.working_node
         pos_all = self.positive.select(task=k, node=node, conditioned=True)
+        known = fsm.reopened.get(node)
+        if known is not None:
+            # A reopened node looks for the branches its known children do not explain.
+            pos_all = [t for t in pos_all if t.novel]
         stats = self._node_stats[k]
         depth = fsm.depth(node) if node != "v0" else 0
         start = self._si_emb[int(fsm.graph.nodes[node]["state"])] if node != "v0" else None
         # Leaf test: episodes succeed right at the node's own important state.
         if (
             node != "v0"
+            and known is None
             and stats["arrivals"] >= cfg.leaf_min_arrivals
             and stats["leaf_hits"] >= cfg.leaf_fraction * stats["arrivals"]
             and depth in self.word_lengths[k]
@@ -602,7 +629,8 @@ class Grounder:
             values = imp.values(table)
             # Peaks of L_omega along the positives only (peak_fraction; 0 keeps every state).
             in_pos = in_pos[peaks(values, ids[: len(pos)], icfg.peak_fraction)[in_pos]]
-            exclude = self._si_emb[fsm.path_states(node)] if node != "v0" else None
+            old = (fsm.path_states(node) if node != "v0" else []) + list(known or [])
+            exclude = self._si_emb[old] if old else None
             chosen = in_pos[
                 select_candidates(
                     table[in_pos], values[in_pos], icfg.kappa, cfg.similarity, exclude=exclude
@@ -623,15 +651,17 @@ class Grounder:
                     self.representation.embed_unique(t.obs[t.cond_index :])
                     for t in choose(pos_all, 4 * icfg.max_trajectories, self.rng)
                 ]
+                longer = [w - depth - 1 for w in self.word_lengths[k] if w > depth + 1]
                 decision = next_states(
                     cand_emb,
                     cuts,
                     cfg.similarity,
                     icfg,
                     completing_allowed=(depth + 1) in self.word_lengths[k],
-                    continuing_allowed=any(w > depth + 1 for w in self.word_lengths[k]),
+                    continuing_allowed=bool(longer),
                     cover_size=self.branching[k].get(depth, 1),
                     start=start,
+                    rest=min(longer, default=1),
                 )
                 children = [self._commit(k, pending[cand[j]]) for j in decision.next]
                 children = [c for c in children if c is not None]
@@ -704,6 +734,14 @@ class Grounder:
         return out
 
     def _new_working_node(self, k: int) -> None:
+        fsm = self.rebuilt[k]
+        if fsm.working_node is None and self.config.reopen_incomplete:
+            nodes = fsm.incomplete_nodes(self.shapes[k])
+            if nodes:
+                fsm.reopen(nodes, self.rng)
+                self._event(k, "reopened", nodes=nodes)
+                if self.config.reopen_reset_policy and self.explorers:
+                    self.explorers[k].reset()
         self._node_stats[k] = {"arrivals": 0, "leaf_hits": 0, "positives": 0}
         self._pending[k] = []
         if self.config.importance.reset_per_node:

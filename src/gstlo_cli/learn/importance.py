@@ -46,6 +46,17 @@ Decisions (the paper is silent or the probe of DESIGN.md section 5 showed a need
   which ``e`` alone completes). Such a run says nothing about what comes next here, and it is
   left out of the cover, whose coverage is then counted over the other positives. Without this,
   such runs kept every cover below ``coverage`` and the node was given up on.
+- ``room_for_rest`` (default True): a candidate passed on the way is a *continuing* child, so
+  the task needs at least ``rest`` more subgoals after it (the fewest that any longer word
+  adds at that depth), and each takes at least one step (one subgoal per state). A visit
+  counts as "passed on the way" only where the run goes on for at least ``rest`` steps after
+  it. The cells from which the runs step onto a letter that completes the task at once are no
+  subgoals, but they are visited in nearly every positive right before its end, and eq. 5
+  gives them as much importance as the letter (both are in every positive; the 9 x 9 run of
+  ``(g&e|d&b)&a&c|f`` expanded ``v0`` into ``f`` and two cells next to it, since their
+  continuing cover beat the completing ``f``). With ``rest = 3`` there (the long branch needs
+  3 more letters) those visits no longer count. Assumes one subgoal per step: turn it off for
+  environments whose states can carry two labels at once.
 - ``max_cover_size`` (default None): the largest set tried as a cover; None takes the task's
   branching at the node's depth (the most next symbols any prefix of that length has in the
   task language; 6 at ``v0`` of ``(f|a|d)&(b|g|c;e)``) but never fewer than ``MIN_COVER_SIZE``
@@ -110,6 +121,9 @@ class ImportanceConfig:
     skip_early_endings: bool = True
     """Leave out of a continuing cover the positives that end with no candidate on the way at
     a depth where the task cannot end (module docstring)."""
+    room_for_rest: bool = True
+    """A state passed on the way counts for a continuing child only where the run goes on for
+    at least one step per subgoal that must still follow it (module docstring)."""
     reset_per_node: bool = True
     """Re-initialise L_omega whenever a new working node is chosen (its targets change)."""
 
@@ -291,6 +305,7 @@ def next_states(
     continuing_allowed: bool = True,
     cover_size: int | None = None,
     start: np.ndarray | None = None,
+    rest: int = 1,
 ) -> NextDecision:
     """Decide which candidates come next to the working node (``next_rule``, module docstring).
 
@@ -302,7 +317,8 @@ def next_states(
     ``config.max_cover_size`` is None is the larger of it and ``MIN_COVER_SIZE``. ``start``: the
     embedding of the working node's own important state; a positive that ends at it (or has no
     step after the cut) ended where the node was reached and says nothing about what comes
-    next, so it is left out.
+    next, so it is left out. ``rest``: the fewest subgoals a continuing child still needs
+    (``room_for_rest``): a visit counts as passed on the way only with ``rest`` steps after it.
     """
     trajectories = [
         z
@@ -323,10 +339,13 @@ def next_states(
     first = np.full((n_t, n_c), np.inf)
     last = np.full((n_t, n_c), -np.inf)
     at_end = np.zeros((n_t, n_c), dtype=bool)
+    room = max(1, int(rest)) if config.room_for_rest else 1
     for i, z in enumerate(trajectories):
         hit = _unit(z) @ cu.T >= similarity  # [T, C]
         at_end[i] = hit[-1]
-        body = hit[1:-1]  # neither the working node's own state nor the final state
+        # neither the working node's own state nor the last `room` states (the final one
+        # included): a continuing child needs `room` more steps for the subgoals after it
+        body = hit[1 : len(hit) - room]
         if body.shape[0]:
             any_hit = body.any(axis=0)
             f = body.argmax(axis=0)

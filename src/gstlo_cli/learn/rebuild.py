@@ -15,6 +15,12 @@ important state in the shared ordered set ``S_I``. The graph has the layout of c
   joined to ``vT`` (``close_as_leaf``).
 - ``close_dead_end``: a node given up on (no evidence after a budget) leaves the frontier with
   no children; it is listed in ``dead_ends`` so a partial result is visible, never hidden.
+- ``incomplete_nodes`` / ``reopen`` (not in the paper; ``LearnerConfig.reopen_incomplete``):
+  once the frontier is empty, the tree is compared with the *shape* of the task language (how
+  many next symbols each prefix of each length has, and whether a word ends there; renaming
+  symbols keeps it). A node with fewer children than every task prefix of its depth that it
+  could stand for cannot be complete: some branch was never taken. Such nodes go back to the
+  frontier once, with their children so far kept in ``reopened``.
 
 Node names are ``n1, n2, ...`` in creation order, so a run with one seed names them the same.
 """
@@ -53,6 +59,8 @@ class RebuiltFSM:
         self.conditioned_count = 0
         """Conditioned trajectories collected at the working node in all."""
         self.dead_ends: list[str] = []
+        self.reopened: dict[str, list[int]] = {}
+        """Nodes put back into the frontier (``reopen``) -> their children's states then."""
         self._next_id = 1
 
     # -- queries ---------------------------------------------------------------------------
@@ -85,6 +93,42 @@ class RebuiltFSM:
 
     def children(self, node: str) -> list[str]:
         return [c for c in self.graph.successors(node) if c != VT]
+
+    def incomplete_nodes(self, shape: dict[int, list[tuple[int, bool]]]) -> list[str]:
+        """Nodes (not ``vT``, not dead ends, not reopened before) that must miss children.
+
+        ``shape`` (``prefix_shape`` of the task language): depth -> ``(number of next symbols,
+        a word ends here)`` of every prefix of that length. A node with ``c`` children stands
+        for a prefix with at least ``c`` next symbols (and, when it is joined to ``vT``, one
+        where a word ends); when every such prefix has more than ``c``, the node is
+        incomplete. Nodes deeper than every word, or with more children than any prefix
+        allows, are left alone (the tree is wrong there, not incomplete).
+        """
+        out = []
+        for node in self.graph.nodes:
+            if node == VT or node in self.dead_ends or node in self.reopened:
+                continue
+            if node in self.frontier:
+                continue
+            depth = self.depth(node)
+            c = len(self.children(node))
+            leaf = self.graph.has_edge(node, VT)
+            fits = [n for n, ends in shape.get(depth, []) if n >= c and (ends or not leaf)]
+            if fits and min(fits) > c:
+                out.append(node)
+        return sorted(out, key=lambda n: (self.depth(n), n != V0, n))
+
+    def reopen(self, nodes: list[str], rng: np.random.Generator) -> None:
+        """Put ``nodes`` back into the frontier (their children stay); if no node is working,
+        draw a new working node."""
+        for node in nodes:
+            if node in self.frontier:
+                continue
+            self.reopened[node] = [int(self.graph.nodes[c]["state"]) for c in self.children(node)]
+            self.discovered[node] = []
+            self.frontier.append(node)
+        if self.working_node is None and self.frontier:
+            self._choose_working(rng)
 
     # -- updates ---------------------------------------------------------------------------
 
@@ -136,9 +180,11 @@ class RebuiltFSM:
         self._choose_working(rng)
 
     def close_dead_end(self, rng: np.random.Generator) -> None:
-        """Give up on the working node (no children, not accepting)."""
+        """Give up on the working node (no children, not accepting); a reopened node keeps the
+        children it had and is not listed as a dead end."""
         node = self._take_working()
-        self.dead_ends.append(node)
+        if node not in self.reopened:
+            self.dead_ends.append(node)
         self._choose_working(rng)
 
     def _take_working(self) -> str:
@@ -169,6 +215,7 @@ class RebuiltFSM:
             "since_discovery": self.since_discovery,
             "conditioned_count": self.conditioned_count,
             "dead_ends": list(self.dead_ends),
+            "reopened": {k: list(v) for k, v in self.reopened.items()},
             "next_id": self._next_id,
         }
 
@@ -182,6 +229,7 @@ class RebuiltFSM:
         out.since_discovery = int(data["since_discovery"])
         out.conditioned_count = int(data["conditioned_count"])
         out.dead_ends = list(data["dead_ends"])
+        out.reopened = {k: [int(x) for x in v] for k, v in data.get("reopened", {}).items()}
         out._next_id = int(data["next_id"])
         return out
 
@@ -207,6 +255,21 @@ class RebuiltFSM:
 
     def dumps(self) -> str:
         return json.dumps(self.to_json(), sort_keys=True)
+
+
+def prefix_shape(words: Any) -> dict[int, list[tuple[int, bool]]]:
+    """Depth -> ``(number of distinct next symbols, some word ends here)`` for every prefix of
+    that length of ``words`` (a task language): what ``RebuiltFSM.incomplete_nodes`` compares
+    the tree with. Renaming the symbols leaves it unchanged."""
+    following: dict[tuple, set] = {}
+    for word in words:
+        word = tuple(word)
+        for i in range(len(word) + 1):
+            following.setdefault(word[:i], set()).add(word[i] if i < len(word) else None)
+    out: dict[int, list[tuple[int, bool]]] = {}
+    for prefix, nxt in following.items():
+        out.setdefault(len(prefix), []).append((len(nxt - {None}), None in nxt))
+    return out
 
 
 def rebuilt_from_known(
