@@ -348,7 +348,7 @@ def test_a_reopened_node_rewards_and_keeps_only_successes_that_avoid_its_childre
     assert g.log[-2]["event"] == "reopened" and g.log[-2]["nodes"] == ["v0"]
     ppo = g.explorers[0]
     assert ppo.n_resets == 1
-    assert any(not torch.equal(a, b) for a, b in zip(before, ppo.policy.parameters()))
+    assert any(not torch.equal(a, b) for a, b in zip(before, ppo.policy.parameters(), strict=True))
     rewards = []
     record = ppo.record
 

@@ -337,3 +337,24 @@ def test_a_subgoal_with_room_for_the_rest_still_counts():
     trajs = [[0, A, 4, B, C], [0, 5, A, B, C], [0, A, 6, 7, B, C]] * 3 + [[0, 4, A, F]]
     d = next_states(onehot([A, F]), [onehot(t) for t in trajs], 0.9, cfg(), rest=2)
     assert d.next == [0] and d.coverage == 0.9
+
+
+def test_runs_ending_on_a_letter_that_completes_alone_need_no_continuing_cover():
+    # v0 of (g&e|d&b)&a&c|f: the runs that end on f (F) wander over its neighbours X, Y first,
+    # some 3 or more steps before the end; others reach f with no candidate on the way, so f
+    # completes alone, and it explains all of them. The few runs of the long branch start
+    # with g (G): the continuing cover is sought among those only.
+    F, X, Y, G = 8, 4, 5, 9
+    to_f = [[0, X, 6, 7, X, F], [0, 6, Y, 7, 6, Y, F], [0, X, 7, 6, 7, F], [0, Y, 6, 7, 10, F]]
+    alone = [[0, 6, 7, F], [0, 7, 10, F]]
+    long = [[0, 6, G, 7, 10, 6, 11], [0, G, 6, 7, 10, 11], [0, 7, G, 10, 6, 7, 11]]
+    trajs = [onehot(t) for t in to_f * 5 + alone + long]
+    cands = onehot([F, X, Y, G])
+    d = next_states(cands, trajs, 0.9, cfg(), rest=3)
+    assert sorted(d.next) == [0, 3] and d.completing and d.coverage == 1.0
+    # without the rule, {X, Y} is a continuing cover of 20 of 25 runs, f joins as completing
+    old = next_states(cands, trajs, 0.9, cfg(completing_first=False, coverage=0.8), rest=3)
+    assert {1, 2} <= set(old.next)
+    # with too few runs left over, no continuing child is guessed from them
+    d = next_states(cands, [onehot(t) for t in to_f * 5 + alone + long[:1]], 0.9, cfg(), rest=3)
+    assert d.next == [0]

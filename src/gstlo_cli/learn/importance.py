@@ -57,6 +57,15 @@ Decisions (the paper is silent or the probe of DESIGN.md section 5 showed a need
   continuing cover beat the completing ``f``). With ``rest = 3`` there (the long branch needs
   3 more letters) those visits no longer count. Assumes one subgoal per step: turn it off for
   environments whose states can carry two labels at once.
+- ``completing_first`` (default True): where a child may complete the task and may be followed
+  by more subgoals, a candidate that ends at least two positives with no candidate on the way
+  completes the task from here. Every positive that ends on it is then explained by it, also
+  when it passed other candidates before (the cells next to ``f`` that the runs of
+  ``(g&e|d&b)&a&c|f`` wander over before stepping onto it, even 3 or more steps before the end).
+  The continuing cover is sought among the other positives only (at least two of them), and
+  left out when no set reaches ``coverage`` of them. Before, such cells formed a continuing
+  cover of 96 % of all runs and became children of ``v0``, and their nodes cost some 250 k steps
+  of a 9 x 9 run. ``b`` of ``(a;b)|c`` always has ``a`` on the way, so it never completes alone.
 - ``max_cover_size`` (default None): the largest set tried as a cover; None takes the task's
   branching at the node's depth (the most next symbols any prefix of that length has in the
   task language; 6 at ``v0`` of ``(f|a|d)&(b|g|c;e)``) but never fewer than ``MIN_COVER_SIZE``
@@ -121,6 +130,10 @@ class ImportanceConfig:
     skip_early_endings: bool = True
     """Leave out of a continuing cover the positives that end with no candidate on the way at
     a depth where the task cannot end (module docstring)."""
+    completing_first: bool = True
+    """Where a child may complete the task, candidates that end at least two positives with no
+    candidate on the way are completing children, and the positives ending on them are not
+    asked for a continuing cover (module docstring)."""
     room_for_rest: bool = True
     """A state passed on the way counts for a continuing child only where the run goes on for
     at least one step per subgoal that must still follow it (module docstring)."""
@@ -362,9 +375,15 @@ def next_states(
     largest = min(int(largest), n_c)
     # A positive "ends on" a candidate only when it met no candidate on the way: b ends the
     # a;b runs of (a;b)|c, but only after a, so b does not complete the task from here.
+    final = at_end
     if continuing_allowed:
         at_end = at_end & ~present.any(axis=1, keepdims=True)
     ends_here = at_end if completing_allowed else np.zeros_like(at_end)
+    alone = np.flatnonzero(at_end.sum(axis=0) >= 2) if completing_allowed else []
+    if config.completing_first and continuing_allowed and len(alone):
+        return _completing_first(
+            list(map(int, alone)), final, present, first, last, largest, config
+        )
     if continuing_allowed:
         for k in range(1, largest + 1):
             covers = _covers(present, k, config.coverage)
@@ -391,6 +410,34 @@ def next_states(
                 best, cov, _ = min(covers, key=lambda c: (c[2], -c[1], c[0]))
                 return _with_completing_rest(list(best), reached, ends_here, cov, True)
     return NextDecision([], False, 0.0)
+
+
+def _completing_first(
+    completes: list[int],
+    final: np.ndarray,
+    present: np.ndarray,
+    first: np.ndarray,
+    last: np.ndarray,
+    largest: int,
+    config: ImportanceConfig,
+) -> NextDecision:
+    """``completing_first``: ``completes`` each ended at least two positives with no candidate
+    on the way, so they complete the task from here. Every positive that ends on one of them is
+    explained by it, whatever it passed on the way; the continuing cover is sought among the
+    others (at least two), and is left out when none reaches ``coverage`` of them."""
+    explained = final[:, completes].any(axis=1)
+    covered = explained.copy()
+    chosen = list(completes)
+    rest = ~explained
+    if rest.sum() >= 2:
+        for k in range(1, largest + 1):
+            covers = _covers(present[rest], k, config.coverage)
+            if covers:
+                best, _ = _earliest(covers, first[rest], last[rest])
+                chosen = [int(j) for j in best] + [j for j in chosen if j not in best]
+                covered |= present[:, list(best)].any(axis=1)
+                break
+    return NextDecision(chosen, True, float(covered.mean()))
 
 
 def _with_completing_rest(
