@@ -358,3 +358,43 @@ def test_runs_ending_on_a_letter_that_completes_alone_need_no_continuing_cover()
     # with too few runs left over, no continuing child is guessed from them
     d = next_states(cands, [onehot(t) for t in to_f * 5 + alone + long[:1]], 0.9, cfg(), rest=3)
     assert d.next == [0]
+
+
+def test_a_decision_is_filled_up_to_the_task_branching_with_the_letters_met_first():
+    # v0 of a&b&c (3 next symbols): every run passes all three letters, so {a} alone covers
+    # them; b and c are each met first in some runs and fill the decision up to 3.
+    Cc = 3
+    runs = [[0, A, 4, B, 5, Cc], [0, 4, B, A, 5, Cc], [0, Cc, 5, A, 4, B], [0, B, Cc, 4, A, 6]] * 3
+    trajs = [onehot(t) for t in runs]
+    cands = onehot([A, B, Cc, 7])
+    d = next_states(
+        cands, trajs, 0.9, cfg(), continuing_allowed=True, completing_allowed=False, branchings=[3]
+    )
+    assert sorted(d.next) == [0, 1, 2] and d.coverage == 1.0
+    plain = next_states(
+        cands, trajs, 0.9, cfg(fill_branching=False), completing_allowed=False, branchings=[3]
+    )
+    assert len(plain.next) == 1
+    # a reopened node that has 2 children already needs 1 more; a prefix with as many next
+    # symbols as the decision has asks for nothing more
+    d = next_states(cands, trajs, 0.9, cfg(), completing_allowed=False, branchings=[3], known=2)
+    assert len(d.next) == 1
+    d = next_states(cands, trajs, 0.9, cfg(), completing_allowed=False, branchings=[1, 3])
+    assert len(d.next) == 1
+
+
+def test_a_letter_met_first_and_again_later_does_not_fill_the_decision():
+    # v0 of a;e with 2 next symbols somewhere else in the task: runs meet e (E) before a,
+    # then e again after a (e must follow a). e is met first in 4 of 10 runs, but each run
+    # comes back to it, so it is no next symbol.
+    E = 5
+    runs = [[0, E, 4, A, 6, E], [0, 4, E, A, 7, E]] * 2 + [[0, A, 4, 6, E]] * 6
+    d = next_states(
+        onehot([A, E]),
+        [onehot(t) for t in runs],
+        0.9,
+        cfg(),
+        completing_allowed=False,
+        branchings=[2],
+    )
+    assert d.next == [0]

@@ -158,7 +158,11 @@ class LearnerConfig(ConfigFile):
     """Re-initialise pi_exp when a node is reopened (the old policy heads straight for the
     known children); False keeps training the old one on the new reward."""
     max_important_states: int | None = None
-    """Size of S_I (and of the FF heads); None: number of task symbols + 2 (spare for mistakes)."""
+    """Size of S_I (and of the FF heads); None: twice the number of task symbols, at least that
+    number + 2. The spare heads are for states that are no symbols: a 9 x 9 run of
+    ``(f|a|d)&(b|g|c;e)`` held 3 of them with the old spare of 2, so ``S_I`` was full and the
+    letter ``c`` found at its reopened ``v0`` could not be added (an FF head is one more row of
+    the FF network's output layer)."""
     buffer_capacity_states: int = 300_000
     """Observations each of B_P and B_N holds at most (oldest trajectories dropped)."""
     max_episode_steps: int = 1000

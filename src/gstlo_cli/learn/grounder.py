@@ -206,7 +206,7 @@ class Grounder:
         self.branching = [branching_by_depth(ws) for ws in words]
         self.shapes = [prefix_shape(ws) for ws in words]
         self.max_depth = max(max(w) for w in self.word_lengths)
-        self.n_heads = cfg.max_important_states or len(self.symbols) + 2
+        self.n_heads = cfg.max_important_states or len(self.symbols) + max(2, len(self.symbols))
 
         self.rng = np.random.default_rng(self.seed)
         torch.manual_seed(self.seed)
@@ -662,6 +662,8 @@ class Grounder:
                     cover_size=self.branching[k].get(depth, 1),
                     start=start,
                     rest=min(longer, default=1),
+                    branchings=[n for n, _ in self.shapes[k].get(depth, [])],
+                    known=len(known or []),
                 )
                 children = [self._commit(k, pending[cand[j]]) for j in decision.next]
                 children = [c for c in children if c is not None]

@@ -66,6 +66,16 @@ Decisions (the paper is silent or the probe of DESIGN.md section 5 showed a need
   left out when no set reaches ``coverage`` of them. Before, such cells formed a continuing
   cover of 96 % of all runs and became children of ``v0``, and their nodes cost some 250 k steps
   of a 9 x 9 run. ``b`` of ``(a;b)|c`` always has ``a`` on the way, so it never completes alone.
+- ``fill_branching`` (default True): a cover is a *minimal* set, but in a task with ``&`` every
+  run passes every operand, so one letter may cover all runs although others come first in
+  many of them (at the reopened ``v0`` of ``(f|a|d)&(b|g|c;e)``, ``c`` was on all 59 runs and
+  the first letter of 33; ``d`` of 11, ``f`` of 7, ``a`` of 3). When the decision (with the
+  children a reopened node has already) is smaller than the number of next symbols of every
+  task prefix of that depth that has at least as many, it is filled up to the smallest such
+  number with the candidates the runs meet first most often (each the first in at least 2 runs
+  and ``FILL_MIN_FRACTION`` of them). A run counts for the letter it meets first only if it is
+  done with that letter before it meets another candidate: ``e`` of ``c;e``, met before ``c``,
+  comes again after ``c``. Such a node would otherwise be reopened later.
 - ``max_cover_size`` (default None): the largest set tried as a cover; None takes the task's
   branching at the node's depth (the most next symbols any prefix of that length has in the
   task language; 6 at ``v0`` of ``(f|a|d)&(b|g|c;e)``) but never fewer than ``MIN_COVER_SIZE``
@@ -78,6 +88,7 @@ Decisions (the paper is silent or the probe of DESIGN.md section 5 showed a need
 from __future__ import annotations
 
 import itertools
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -134,6 +145,9 @@ class ImportanceConfig:
     """Where a child may complete the task, candidates that end at least two positives with no
     candidate on the way are completing children, and the positives ending on them are not
     asked for a continuing cover (module docstring)."""
+    fill_branching: bool = True
+    """Fill a decision up to the fewest children the task's shape allows at the node's depth,
+    with the candidates the runs meet first most often (module docstring)."""
     room_for_rest: bool = True
     """A state passed on the way counts for a continuing child only where the run goes on for
     at least one step per subgoal that must still follow it (module docstring)."""
@@ -319,6 +333,8 @@ def next_states(
     cover_size: int | None = None,
     start: np.ndarray | None = None,
     rest: int = 1,
+    branchings: Sequence[int] = (),
+    known: int = 0,
 ) -> NextDecision:
     """Decide which candidates come next to the working node (``next_rule``, module docstring).
 
@@ -332,6 +348,10 @@ def next_states(
     step after the cut) ended where the node was reached and says nothing about what comes
     next, so it is left out. ``rest``: the fewest subgoals a continuing child still needs
     (``room_for_rest``): a visit counts as passed on the way only with ``rest`` steps after it.
+    ``branchings``: how many next symbols each task prefix of this depth has; ``known``: the
+    children the node has already (a reopened node). With ``fill_branching``, a decision with
+    fewer children than every prefix that could hold it is filled up with the candidates the
+    runs meet first (module docstring).
     """
     trajectories = [
         z
@@ -376,20 +396,26 @@ def next_states(
     # A positive "ends on" a candidate only when it met no candidate on the way: b ends the
     # a;b runs of (a;b)|c, but only after a, so b does not complete the task from here.
     final = at_end
+
+    def fill(decision: NextDecision) -> NextDecision:
+        if not config.fill_branching or not decision.next:
+            return decision
+        return _fill_branching(decision, first, last, final, completing_allowed, branchings, known)
+
     if continuing_allowed:
         at_end = at_end & ~present.any(axis=1, keepdims=True)
     ends_here = at_end if completing_allowed else np.zeros_like(at_end)
     alone = np.flatnonzero(at_end.sum(axis=0) >= 2) if completing_allowed else []
     if config.completing_first and continuing_allowed and len(alone):
-        return _completing_first(
-            list(map(int, alone)), final, present, first, last, largest, config
+        return fill(
+            _completing_first(list(map(int, alone)), final, present, first, last, largest, config)
         )
     if continuing_allowed:
         for k in range(1, largest + 1):
             covers = _covers(present, k, config.coverage)
             if covers:
                 best, cov = _earliest(covers, first, last)
-                return _with_completing_rest(list(best), present | ends_here, ends_here, cov)
+                return fill(_with_completing_rest(list(best), present | ends_here, ends_here, cov))
     if completing_allowed:
         # A candidate reaches a positive where it is passed on the way (when more subgoals may
         # follow at this depth) or where it ends the task: c of (a;b)|c ends the task, a is
@@ -408,8 +434,52 @@ def next_states(
                 covers.append((s, cov, float(when)))
             if covers:
                 best, cov, _ = min(covers, key=lambda c: (c[2], -c[1], c[0]))
-                return _with_completing_rest(list(best), reached, ends_here, cov, True)
+                return fill(_with_completing_rest(list(best), reached, ends_here, cov, True))
     return NextDecision([], False, 0.0)
+
+
+FILL_MIN_FRACTION = 0.05
+"""``fill_branching`` adds a candidate only when it is met first in at least 2 runs and this
+fraction of them."""
+
+
+def _fill_branching(
+    decision: NextDecision,
+    first: np.ndarray,
+    last: np.ndarray,
+    final: np.ndarray,
+    completing_allowed: bool,
+    branchings: Sequence[int],
+    known: int,
+) -> NextDecision:
+    """``fill_branching``: add the candidates met first most often until the node has as many
+    children as the fewest any task prefix of its depth could have (one with at least as many
+    next symbols as it has now)."""
+    have = len(decision.next) + known
+    need = min((n for n in branchings if n >= have), default=have)
+    if need <= have:
+        return decision
+    when = first
+    if completing_allowed:
+        # the final state comes after every state passed on the way
+        when = np.minimum(first, np.where(final, 1e9, np.inf))
+    # A letter met first counts only when the run is done with it before it meets another
+    # candidate: e of c;e, met before c, is met again after c (here or at the end).
+    latest = np.where(final, 1e9, last)
+    counts = np.zeros(first.shape[1], dtype=np.int64)
+    for i in np.flatnonzero(np.isfinite(when).any(axis=1)):
+        j = int(np.argmin(when[i]))
+        others = np.delete(when[i], j)
+        if not others.size or latest[i, j] < others.min():
+            counts[j] += 1
+    floor = max(2, FILL_MIN_FRACTION * len(first))
+    order = [int(j) for j in np.argsort(-counts, kind="stable") if counts[j] >= floor]
+    extra = [j for j in order if j not in decision.next][: need - have]
+    if not extra:
+        return decision
+    chosen = decision.next + extra
+    reached = np.isfinite(when[:, chosen]).any(axis=1)
+    return NextDecision(chosen, decision.completing, max(decision.coverage, float(reached.mean())))
 
 
 def _completing_first(
