@@ -367,19 +367,20 @@ def test_a_decision_is_filled_up_to_the_task_branching_with_the_letters_met_firs
     runs = [[0, A, 4, B, 5, Cc], [0, 4, B, A, 5, Cc], [0, Cc, 5, A, 4, B], [0, B, Cc, 4, A, 6]] * 3
     trajs = [onehot(t) for t in runs]
     cands = onehot([A, B, Cc, 7])
+    on = cfg(fill_branching=True)
     d = next_states(
-        cands, trajs, 0.9, cfg(), continuing_allowed=True, completing_allowed=False, branchings=[3]
+        cands, trajs, 0.9, on, continuing_allowed=True, completing_allowed=False, branchings=[3]
     )
     assert sorted(d.next) == [0, 1, 2] and d.coverage == 1.0
-    plain = next_states(
-        cands, trajs, 0.9, cfg(fill_branching=False), completing_allowed=False, branchings=[3]
-    )
+    plain = next_states(cands, trajs, 0.9, cfg(), completing_allowed=False, branchings=[3])
     assert len(plain.next) == 1
-    # a reopened node that has 2 children already needs 1 more; a prefix with as many next
-    # symbols as the decision has asks for nothing more
-    d = next_states(cands, trajs, 0.9, cfg(), completing_allowed=False, branchings=[3], known=2)
+    # a reopened node that has 2 children already needs 1 more (the cover's); a prefix with as
+    # many next symbols as the decision has asks for nothing more
+    d = next_states(cands, trajs, 0.9, on, completing_allowed=False, branchings=[3], known=2)
     assert len(d.next) == 1
-    d = next_states(cands, trajs, 0.9, cfg(), completing_allowed=False, branchings=[1, 3])
+    d = next_states(cands, trajs, 0.9, on, completing_allowed=False, branchings=[3], known=1)
+    assert len(d.next) == 2
+    d = next_states(cands, trajs, 0.9, on, completing_allowed=False, branchings=[1, 3])
     assert len(d.next) == 1
 
 
@@ -393,7 +394,7 @@ def test_a_letter_met_first_and_again_later_does_not_fill_the_decision():
         onehot([A, E]),
         [onehot(t) for t in runs],
         0.9,
-        cfg(),
+        cfg(fill_branching=True),
         completing_allowed=False,
         branchings=[2],
     )

@@ -66,16 +66,19 @@ Decisions (the paper is silent or the probe of DESIGN.md section 5 showed a need
   left out when no set reaches ``coverage`` of them. Before, such cells formed a continuing
   cover of 96 % of all runs and became children of ``v0``, and their nodes cost some 250 k steps
   of a 9 x 9 run. ``b`` of ``(a;b)|c`` always has ``a`` on the way, so it never completes alone.
-- ``fill_branching`` (default True): a cover is a *minimal* set, but in a task with ``&`` every
-  run passes every operand, so one letter may cover all runs although others come first in
-  many of them (at the reopened ``v0`` of ``(f|a|d)&(b|g|c;e)``, ``c`` was on all 59 runs and
-  the first letter of 33; ``d`` of 11, ``f`` of 7, ``a`` of 3). When the decision (with the
-  children a reopened node has already) is smaller than the number of next symbols of every
-  task prefix of that depth that has at least as many, it is filled up to the smallest such
-  number with the candidates the runs meet first most often (each the first in at least 2 runs
-  and ``FILL_MIN_FRACTION`` of them). A run counts for the letter it meets first only if it is
-  done with that letter before it meets another candidate: ``e`` of ``c;e``, met before ``c``,
-  comes again after ``c``. Such a node would otherwise be reopened later.
+- ``fill_branching`` (default False, tried and not kept on): a cover is a *minimal* set, but in
+  a task with ``&`` every run passes every operand, so one letter may cover all runs although
+  others come first in many of them (at the reopened ``v0`` of ``(f|a|d)&(b|g|c;e)``, ``c`` was
+  on all 59 runs and the first letter of 33; ``d`` of 11, ``f`` of 7, ``a`` of 3). When the
+  decision (with the children a reopened node has already) is smaller than the number of next
+  symbols of every task prefix of that depth that has at least as many, it is filled up to the
+  smallest such number with the candidates the runs meet first most often (each the first in at
+  least 2 runs and ``FILL_MIN_FRACTION`` of them). A run counts for the letter it meets first
+  only if it is done with that letter before it meets another candidate: ``e`` of ``c;e``, met
+  before ``c``, comes again after ``c``. Such a node would otherwise be reopened later. Off by
+  default: in the 9 x 9 run of ``(f|a|d)&(b|g|c;e)`` it filled ``v0`` with a cell next to ``e``
+  (candidates met first include such cells as well as letters), and that run ended at 0.57
+  against 0.86 without it (one seed, and the number of FF heads changed in the same run).
 - ``max_cover_size`` (default None): the largest set tried as a cover; None takes the task's
   branching at the node's depth (the most next symbols any prefix of that length has in the
   task language; 6 at ``v0`` of ``(f|a|d)&(b|g|c;e)``) but never fewer than ``MIN_COVER_SIZE``
@@ -145,9 +148,9 @@ class ImportanceConfig:
     """Where a child may complete the task, candidates that end at least two positives with no
     candidate on the way are completing children, and the positives ending on them are not
     asked for a continuing cover (module docstring)."""
-    fill_branching: bool = True
+    fill_branching: bool = False
     """Fill a decision up to the fewest children the task's shape allows at the node's depth,
-    with the candidates the runs meet first most often (module docstring)."""
+    with the candidates the runs meet first most often (module docstring; off by default)."""
     room_for_rest: bool = True
     """A state passed on the way counts for a continuing child only where the run goes on for
     at least one step per subgoal that must still follow it (module docstring)."""
