@@ -369,3 +369,35 @@ def test_a_reopened_node_rewards_and_keeps_only_successes_that_avoid_its_childre
     n_rewarded = int(sum((r > 0).sum() for r in rewards))
     assert len(via_ab) <= n_rewarded <= len(via_ab) + env.num_envs
     assert g._node_stats[0]["positives"] <= len(via_ab)
+
+
+def test_a_reopened_node_whose_successes_all_need_a_known_child_is_given_up_on_soon():
+    """(a;b)|(b;a) with the tree v0 -> a -> b -> vT: v0 is reopened (two next symbols), but
+    every success passes a, so none avoids the known child; v0 is closed again after
+    max_stale_trajectories conditioned trajectories, keeps its child, and is no dead end."""
+    from gstlo_cli.learn.grounder import ImportantState
+    from gstlo_cli.learn.representation import RepresentationConfig
+
+    torch.set_num_threads(1)
+    task = "(a;b)|(b;a)"
+    env = TinyLetterVec(8, task, LETTERS)
+    cfg = small_config(representation=RepresentationConfig(kind="pixels"))
+    cfg.similarity = 0.9999
+    cfg.max_stale_trajectories = 40
+    g = Grounder(env, [task], cfg, seed=0)
+    for i, cell in enumerate((LETTERS["a"], LETTERS["b"])):
+        env.pos[0] = cell
+        g.S_I.append(ImportantState(i, env._obs()[0], 0, 0, 0, "v0", 0))
+    g._refresh_si()
+    fsm = g.rebuilt[0]
+    rng = np.random.default_rng(0)
+    fsm.expand([0], rng)
+    fsm.expand([1], rng)
+    fsm.close_as_leaf(rng)
+    g._new_working_node(0)
+    assert fsm.reopened == {"v0": [0]} and fsm.working_node == "v0"
+    g.run(20_000)
+    closed = [e for e in g.log if e["event"] == "dead_end" and e["node"] == "v0"]
+    assert closed and closed[0]["positives"] == 0
+    assert fsm.done and fsm.dead_ends == [] and len(fsm.children("v0")) == 1
+    assert g.env_steps < 20_000

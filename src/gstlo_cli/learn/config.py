@@ -147,7 +147,9 @@ class LearnerConfig(ConfigFile):
     max_stale_trajectories: int = 400
     """A working node other than v0 with at least min_positive_per_node conditioned positives,
     candidates but no next state among them, and no new candidate in this many conditioned
-    trajectories is given up on (before max_node_trajectories)."""
+    trajectories is given up on (before max_node_trajectories); so is a reopened node whose
+    first this many conditioned trajectories held fewer than importance.min_positive
+    successes that avoided its known children."""
     reopen_incomplete: bool = True
     """Once every task's tree is closed, put back into the frontier (once) each node with fewer
     children than the task language's shape allows at its depth (``RebuiltFSM.incomplete_nodes``:

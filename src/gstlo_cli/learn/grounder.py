@@ -39,7 +39,9 @@ Decisions where the paper is vague are documented on ``LearnerConfig`` fields an
   ``leaf_fraction`` of the episodes that reached its state succeeded right there; it is given up
   on (``dead_ends``) after ``max_node_trajectories`` conditioned trajectories, or sooner (not
   ``v0``) when it has had enough positives and candidates, and ``max_stale_trajectories``
-  trajectories brought no new candidate while no next state could be chosen among them.
+  trajectories brought no new candidate while no next state could be chosen among them; a
+  reopened node, when its first ``max_stale_trajectories`` conditioned trajectories held fewer
+  than ``importance.min_positive`` successes that avoided its known children.
 - Negatives at a node: once ``pi_exp`` finishes the task from the working node every time, no
   conditioned failure is left to contrast with (a 9 x 9 run held 2,898 conditioned successes
   and 1 failure at its node, which was then given up on); failures stored for other nodes that
@@ -687,8 +689,17 @@ class Grounder:
             and stats["positives"] >= cfg.min_positive_per_node
             and bool(fsm.discovered.get(node))
         )
-        if fsm.conditioned_count >= cfg.max_node_trajectories or (
-            evidence and fsm.since_discovery >= cfg.max_stale_trajectories
+        # A reopened node whose runs almost never avoid its known children (every word after
+        # it may need one of them later) is given up on as soon as a stale node would be.
+        unrewarding = (
+            known is not None
+            and fsm.conditioned_count >= cfg.max_stale_trajectories
+            and stats["positives"] < cfg.importance.min_positive
+        )
+        if (
+            fsm.conditioned_count >= cfg.max_node_trajectories
+            or (evidence and fsm.since_discovery >= cfg.max_stale_trajectories)
+            or unrewarding
         ):
             self._event(
                 k,
