@@ -64,7 +64,11 @@ def ground_command(
     max_steps: Annotated[int | None, typer.Option(help="Episode time limit.")] = None,
     envs: Annotated[int, typer.Option(help="Parallel episodes per task.")] = 16,
     threads: Annotated[
-        int, typer.Option(help="Torch CPU threads (1 is fastest for these small networks).")
+        int,
+        typer.Option(
+            help="Torch CPU threads (1 leaves the other cores to parallel runs; 2 ran the "
+            "9 x 9 learner benchmark 14 % faster on an idle 2-core machine)."
+        ),
     ] = 1,
     checkpoint_every: Annotated[
         int, typer.Option(help="Environment steps between checkpoints.")
