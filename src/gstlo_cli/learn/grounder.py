@@ -25,9 +25,19 @@ cannot serve two tasks).
 
 Decisions where the paper is vague are documented on ``LearnerConfig`` fields and here:
 - A node is *next* to the working node by the rule of ``importance.next_states``; the task FSM
-  is used only for its word lengths (a child that completes the task must sit at a depth some
-  word has; a node deeper than the longest word gets no children) and its branching by depth
-  (``branching_by_depth``: how many next states a cover may have there).
+  is used only for the shape of its language, never for which symbol is which: word lengths
+  (a child that completes the task must sit at a depth some word has; a node deeper than the
+  longest word gets no children; a continuing child needs room for the fewest subgoals still
+  to come, ``importance.room_for_rest``), the branching by depth (``branching_by_depth``: how
+  many next states a cover may have there) and how many next symbols each prefix has
+  (``rebuild.prefix_shape``).
+- Reopening (``reopen_incomplete``): once a task's frontier is empty, the nodes with fewer
+  children than every task prefix of their depth could have (``RebuiltFSM.incomplete_nodes``)
+  go back to the frontier once, ``pi_exp`` is re-initialised (``reopen_reset_policy``), and at
+  such a node a success counts (as PPO reward and as a positive of eq. 5) only when, after the
+  node's state, it visited none of the node's children known then (``Trajectory.novel``).
+  Known limit: a branch whose words all pass a known child later (``g`` then ``c`` after
+  ``d`` in ``d;(f|c&(g|b|a&e))``, where ``c`` is known) can never be such a success.
 - Candidates (importance >= kappa) are kept per working node and join ``S_I`` only when the
   node is expanded and they are chosen as its next states, so early spurious candidates never
   take one of the ``|G| + 2`` FF heads.
