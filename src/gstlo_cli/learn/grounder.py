@@ -967,13 +967,11 @@ def branching_by_depth(words: Any) -> dict[int, int]:
     """Depth -> the most distinct next symbols any prefix of that length has among ``words``
     (the task language): ``next_states`` tries covers that large at a node of that depth (and
     never smaller than ``importance.MIN_COVER_SIZE``)."""
-    following: dict[tuple[str, ...], set[str]] = {}
-    for w in words:
-        for i in range(len(w)):
-            following.setdefault(tuple(w[:i]), set()).add(w[i])
     out: dict[int, int] = {}
-    for prefix, nxt in following.items():
-        out[len(prefix)] = max(out.get(len(prefix), 0), len(nxt))
+    for depth, prefixes in prefix_shape(words).items():
+        most = max(n for n, _ in prefixes)
+        if most:
+            out[depth] = most
     return out
 
 

@@ -257,17 +257,23 @@ class RebuiltFSM:
         return json.dumps(self.to_json(), sort_keys=True)
 
 
-def prefix_shape(words: Any) -> dict[int, list[tuple[int, bool]]]:
-    """Depth -> ``(number of distinct next symbols, some word ends here)`` for every prefix of
-    that length of ``words`` (a task language): what ``RebuiltFSM.incomplete_nodes`` compares
-    the tree with. Renaming the symbols leaves it unchanged."""
+def following_symbols(words: Any) -> dict[tuple, set]:
+    """Every prefix of ``words`` (a task language) -> the symbols that come next after it, with
+    ``None`` where a word ends there."""
     following: dict[tuple, set] = {}
     for word in words:
         word = tuple(word)
         for i in range(len(word) + 1):
             following.setdefault(word[:i], set()).add(word[i] if i < len(word) else None)
+    return following
+
+
+def prefix_shape(words: Any) -> dict[int, list[tuple[int, bool]]]:
+    """Depth -> ``(number of distinct next symbols, some word ends here)`` for every prefix of
+    that length of ``words`` (a task language): what ``RebuiltFSM.incomplete_nodes`` compares
+    the tree with. Renaming the symbols leaves it unchanged."""
     out: dict[int, list[tuple[int, bool]]] = {}
-    for prefix, nxt in following.items():
+    for prefix, nxt in following_symbols(words).items():
         out.setdefault(len(prefix), []).append((len(nxt - {None}), None in nxt))
     return out
 
@@ -288,11 +294,7 @@ def rebuilt_from_known(
     """
     from gstlo_cli.tl.fsm import language
 
-    words = language(task_fsm, satisfiable_only=True)
-    following: dict[tuple[str, ...], set] = {}
-    for word in words:
-        for i in range(len(word) + 1):
-            following.setdefault(word[:i], set()).add(word[i] if i < len(word) else None)
+    following = following_symbols(language(task_fsm, satisfiable_only=True))
     out = RebuiltFSM(rounds_without_discovery)
     out.frontier = []
     stack = [(V0, ())]
