@@ -107,3 +107,28 @@ def test_resume_ends_where_the_uninterrupted_run_ends(tmp_path, fast_config):
         for r in read_jsonl(tmp_path / "part" / "metrics.jsonl")
     ]
     assert ma[-1] == mb[-1]
+
+
+def test_resuming_a_checkpoint_with_another_head_count_says_how(tmp_path, fast_config):
+    # A run made with 3 FF heads; its config then asks for the default (4 for 2 letters), as
+    # a run of an older gstlo does: the resume is refused with the setting that fixes it.
+    cfg = tmp_path / "heads.toml"
+    cfg.write_text(
+        fast_config.read_text().replace("metrics_every", "max_important_states = 3\nmetrics_every")
+    )
+    run = tmp_path / "run"
+    first = ground(
+        "--task", "a;b", *TINY, "--config", str(cfg), "--steps", "800", "--out", str(run)
+    )
+    assert first.exit_code in (0, 1), first.output
+    saved = (run / "config.toml").read_text()
+    assert "max_important_states = 3" in saved
+    (run / "config.toml").write_text(
+        saved.replace("max_important_states = 3", 'max_important_states = "none"')
+    )
+    refused = ground("--resume", str(run), "--steps", "1600")
+    assert refused.exit_code == 2, refused.output
+    assert "max_important_states = 3" in refused.output and "Traceback" not in refused.output
+    (run / "config.toml").write_text(saved)
+    again = ground("--resume", str(run), "--steps", "1600")
+    assert again.exit_code in (0, 1), again.output

@@ -129,6 +129,14 @@ class Session:
         state = load_checkpoint(self.paths.checkpoint)
         if not isinstance(state, dict) or state.get("format") != RUN_FORMAT:
             raise RunDirError(f"{self.paths.checkpoint}: not a gstlo checkpoint")
+        heads = _checkpoint_heads(state, self.grounder.n_actions)
+        if heads is not None and heads != self.grounder.n_heads:
+            raise RunDirError(
+                f"{self.paths.checkpoint}: the checkpoint has FF heads for {heads} important "
+                f"states, this version makes {self.grounder.n_heads} for these tasks (gstlo "
+                f"before 2026-12-13 made symbols + 2); to resume it, set "
+                f"max_important_states = {heads} in {self.paths.config}"
+            )
         try:
             self.grounder.load_state_dict(state["grounder"])
         except (KeyError, ValueError, RuntimeError) as exc:
@@ -337,6 +345,16 @@ def plot_accuracy(metrics_path: Path, out: Path) -> None:
 
 
 ProgressHook = Callable[[dict[str, Any]], None]
+
+
+def _checkpoint_heads(state: dict[str, Any], n_actions: int) -> int | None:
+    """How many important states the FF output layer of a checkpoint holds (None if unknown)."""
+    try:
+        net = state["grounder"]["ff"]["net"]
+        weights = [v for k, v in net.items() if k.endswith("weight")]
+        return int(weights[-1].shape[0]) // int(n_actions)
+    except (KeyError, TypeError, IndexError, AttributeError):
+        return None
 
 
 def run_session(
