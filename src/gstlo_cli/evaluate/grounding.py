@@ -129,7 +129,7 @@ class Session:
         state = load_checkpoint(self.paths.checkpoint)
         if not isinstance(state, dict) or state.get("format") != RUN_FORMAT:
             raise RunDirError(f"{self.paths.checkpoint}: not a gstlo checkpoint")
-        heads = _checkpoint_heads(state, self.grounder.n_actions)
+        heads = checkpoint_heads(state, self.grounder.n_actions)
         if heads is not None and heads != self.grounder.n_heads:
             raise RunDirError(
                 f"{self.paths.checkpoint}: the checkpoint has FF heads for {heads} important "
@@ -347,8 +347,9 @@ def plot_accuracy(metrics_path: Path, out: Path) -> None:
 ProgressHook = Callable[[dict[str, Any]], None]
 
 
-def _checkpoint_heads(state: dict[str, Any], n_actions: int) -> int | None:
-    """How many important states the FF output layer of a checkpoint holds (None if unknown)."""
+def checkpoint_heads(state: dict[str, Any], n_actions: int) -> int | None:
+    """How many important states the FF output layer of a checkpoint holds (None if unknown):
+    the layer is [actions * heads, hidden], so its size fixes how many states fit."""
     try:
         net = state["grounder"]["ff"]["net"]
         weights = [v for k, v in net.items() if k.endswith("weight")]

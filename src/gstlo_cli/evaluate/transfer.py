@@ -24,6 +24,7 @@ import numpy as np
 from gstlo_cli.evaluate.grounding import (
     GroundJob,
     Session,
+    checkpoint_heads,
     load_run_spec,
     run_session,
     start_run,
@@ -71,9 +72,9 @@ def prepare_transfer(
         )
 
     old_state = checkpoint["grounder"]
-    # The FF output layer is [actions * heads, hidden]: its size fixes how many states fit.
-    last_weight = [v for k, v in old_state["ff"]["net"].items() if k.endswith("weight")][-1]
-    heads = int(last_weight.shape[0]) // n_actions
+    heads = checkpoint_heads(checkpoint, n_actions)
+    if heads is None:
+        raise TransferError(f"{old_root}: its checkpoint holds no FF heads to transfer")
     needed = len(set().union(*(symbols_of(t) for t in tasks)) | set(known))
     if needed > heads:
         raise TransferError(

@@ -215,8 +215,8 @@ class Grounder:
         self.symbols = tuple(sorted({s for f in self.task_fsms for s in symbols_of(f)}))
         words = [language(f) for f in self.task_fsms]
         self.word_lengths = [sorted({len(w) for w in ws}) for ws in words]
-        self.branching = [branching_by_depth(ws) for ws in words]
         self.shapes = [prefix_shape(ws) for ws in words]
+        self.branching = [_most_next_by_depth(s) for s in self.shapes]
         self.max_depth = max(max(w) for w in self.word_lengths)
         self.n_heads = cfg.max_important_states or len(self.symbols) + max(2, len(self.symbols))
 
@@ -967,8 +967,13 @@ def branching_by_depth(words: Any) -> dict[int, int]:
     """Depth -> the most distinct next symbols any prefix of that length has among ``words``
     (the task language): ``next_states`` tries covers that large at a node of that depth (and
     never smaller than ``importance.MIN_COVER_SIZE``)."""
+    return _most_next_by_depth(prefix_shape(words))
+
+
+def _most_next_by_depth(shape: dict[int, list[tuple[int, bool]]]) -> dict[int, int]:
+    """``branching_by_depth`` of a language given by its ``prefix_shape``."""
     out: dict[int, int] = {}
-    for depth, prefixes in prefix_shape(words).items():
+    for depth, prefixes in shape.items():
         most = max(n for n, _ in prefixes)
         if most:
             out[depth] = most
