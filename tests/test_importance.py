@@ -399,3 +399,19 @@ def test_a_letter_met_first_and_again_later_does_not_fill_the_decision():
         branchings=[2],
     )
     assert d.next == [0]
+
+
+def test_among_equally_small_covers_the_one_reaching_more_runs_wins():
+    # a;b;c from v0. X = 4 is the cell the runs step onto a from, in 9 runs of 10 (the 10th
+    # comes from another side), and it passed kappa like a (f_theta puts them close). Both
+    # {X} and {a} reach 90 % of the runs before their end; X comes first. The old rule
+    # ("earliest") took X; "coverage" takes a, which every run passes.
+    X = 4
+    trajs = [[0, 5, X, A, 6, B, 7, C] for _ in range(9)] + [[0, 6, A, 5, B, 7, C]]
+    cands = (X, A, B, C)
+    names = ["X", "a", "b", "c"]
+    rule = lambda tie: next_states(  # noqa: E731
+        onehot(list(cands)), [onehot(t) for t in trajs], 0.9, cfg(cover_tie_break=tie)
+    )
+    assert [names[j] for j in rule("coverage").next] == ["a"]
+    assert [names[j] for j in rule("earliest").next] == ["X"]

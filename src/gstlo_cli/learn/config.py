@@ -218,6 +218,7 @@ class LearnerConfig(ConfigFile):
             raise ConfigError("importance.max_cover_size", "must be >= 1 or none")
         _choice(i, "importance.", "next_rule", ("cover", "importance"))
         _choice(i, "importance.", "discount_by", ("time", "position"))
+        _choice(i, "importance.", "cover_tie_break", ("coverage", "earliest"))
         if i.l1_penalty < 0:
             raise ConfigError("importance.l1_penalty", "must be >= 0 (0 turns it off)")
         if i.lr <= 0:

@@ -29,7 +29,10 @@ Decisions (the paper is silent or the probe of DESIGN.md section 5 showed a need
 - Which candidates come *next* to the working node (``next_rule``):
   ``"cover"`` (default): a minimal set of candidates such that (at least ``coverage`` of) the
   positive trajectories visit one of them before their final state; among equally small sets,
-  the one that tends to come first (it occurs before the competitor's last visit most often).
+  those that reach the most positives (``cover_tie_break = "coverage"``), and among these the
+  one that tends to come first (it occurs before the competitor's last visit most often). With
+  ``"earliest"`` (the rule before 2026-12-15) coverage is not compared: the cell from which
+  most runs step onto a letter reached 90 % of them like the letter, came first, and won.
   A candidate that *is* the final state (the subgoal that completes the task) becomes next only
   where the task's word lengths allow a completion at that depth, and a positive counts as
   ending on it only when it met no candidate on the way (b ends the a;b runs of (a;b)|c, but
@@ -104,6 +107,7 @@ from gstlo_cli.learn.pre_fr import _unit, visits
 
 NextRule = Literal["cover", "importance"]
 DiscountBy = Literal["time", "position"]
+CoverTieBreak = Literal["coverage", "earliest"]
 
 
 @dataclass
@@ -135,6 +139,9 @@ class ImportanceConfig:
     """How discovered states are judged next to the working node (see module docstring)."""
     coverage: float = 0.9
     """Fraction of positive trajectories a "cover" set must reach before their final state."""
+    cover_tie_break: CoverTieBreak = "coverage"
+    """Among equally small covers: "coverage", those reaching the most positives first, then
+    the one that comes first; "earliest", the one that comes first (module docstring)."""
     max_cover_size: int | None = None
     """Largest candidate set tried as a cover; None: the task's branching at the node's depth,
     at least ``MIN_COVER_SIZE``."""
@@ -417,7 +424,7 @@ def next_states(
         for k in range(1, largest + 1):
             covers = _covers(present, k, config.coverage)
             if covers:
-                best, cov = _earliest(covers, first, last)
+                best, cov = _earliest(covers, first, last, config.cover_tie_break)
                 return fill(_with_completing_rest(list(best), present | ends_here, ends_here, cov))
     if completing_allowed:
         # A candidate reaches a positive where it is passed on the way (when more subgoals may
@@ -436,7 +443,10 @@ def next_states(
                 when = reach[:, list(s)].min(axis=1)[hit].mean()
                 covers.append((s, cov, float(when)))
             if covers:
-                best, cov, _ = min(covers, key=lambda c: (c[2], -c[1], c[0]))
+                if config.cover_tie_break == "coverage":
+                    best, cov, _ = min(covers, key=lambda c: (-c[1], c[2], c[0]))
+                else:
+                    best, cov, _ = min(covers, key=lambda c: (c[2], -c[1], c[0]))
                 return fill(_with_completing_rest(list(best), reached, ends_here, cov, True))
     return NextDecision([], False, 0.0)
 
@@ -506,7 +516,7 @@ def _completing_first(
         for k in range(1, largest + 1):
             covers = _covers(present[rest], k, config.coverage)
             if covers:
-                best, _ = _earliest(covers, first[rest], last[rest])
+                best, _ = _earliest(covers, first[rest], last[rest], config.cover_tie_break)
                 chosen = [int(j) for j in best] + [j for j in chosen if j not in best]
                 covered |= present[:, list(best)].any(axis=1)
                 break
@@ -596,10 +606,21 @@ def peaks(values: np.ndarray, sequences: list[np.ndarray], fraction: float) -> n
 
 
 def _earliest(
-    covers: list[tuple[tuple[int, ...], float]], first: np.ndarray, last: np.ndarray
+    covers: list[tuple[tuple[int, ...], float]],
+    first: np.ndarray,
+    last: np.ndarray,
+    tie_break: CoverTieBreak = "coverage",
 ) -> tuple[tuple[int, ...], float]:
     """Among equally small covers, the one whose first visit precedes the others' last visit
-    most often (a prerequisite is always visited before what depends on it)."""
+    most often (a prerequisite is always visited before what depends on it); with
+    ``tie_break = "coverage"`` only the covers that reach the most positives are compared."""
+    if tie_break == "coverage":
+        most = max(c for _, c in covers)
+        covers = [c for c in covers if c[1] >= most]
+    elif tie_break != "earliest":
+        raise ValueError(
+            f"ImportanceConfig.cover_tie_break must be 'coverage' or 'earliest', got {tie_break!r}"
+        )
     if len(covers) == 1:
         return covers[0]
     if len(covers) > MAX_TIED_COVERS:
