@@ -384,6 +384,7 @@ def test_a_reopened_node_whose_successes_all_need_a_known_child_is_given_up_on_s
     cfg = small_config(representation=RepresentationConfig(kind="pixels"))
     cfg.similarity = 0.9999
     cfg.max_stale_trajectories = 40
+    cfg.restart_unmatched = 0  # the closed tree holds a;b only: it would be grown again
     g = Grounder(env, [task], cfg, seed=0)
     for i, cell in enumerate((LETTERS["a"], LETTERS["b"])):
         env.pos[0] = cell
@@ -401,3 +402,44 @@ def test_a_reopened_node_whose_successes_all_need_a_known_child_is_given_up_on_s
     assert closed and closed[0]["positives"] == 0
     assert fsm.done and fsm.dead_ends == [] and len(fsm.children("v0")) == 1
     assert g.env_steps < 20_000
+
+
+def _close_as(g: Grounder, chain: list[int], leaf: bool) -> None:
+    """Grow task 0's tree into the chain v0 -> chain[0] -> ... and close it (hand-made)."""
+    fsm = g.rebuilt[0]
+    for s in chain:
+        fsm.expand([s], g.rng)
+    if leaf:
+        fsm.close_as_leaf(g.rng)
+    else:
+        fsm.close_dead_end(g.rng)
+    assert fsm.done
+
+
+def test_a_closed_tree_that_fits_no_labeling_is_grown_again():
+    g = make_grounder("a;b")
+    # a;b closed as v0 -> s0 -> s1 -> vT fits; as v0 -> s0 (a dead end) it holds no word.
+    _close_as(g, [0, 1], leaf=True)
+    assert not g._restart_if_unmatched() and g.restarts == 0
+    g = make_grounder("a;b")
+    _close_as(g, [0], leaf=False)
+    old_names = set(g.rebuilt[0].graph.nodes)
+    assert g._restart_if_unmatched()
+    assert g.restarts == 1 and not g.done and g.rebuilt[0].working_node == "v0"
+    (event,) = [e for e in g.log if e["event"] == "restarted"]
+    assert event["attempt"] == 1 and event["tree"]["dead_ends"] == ["n1"]
+    # the next nodes get new names: runs stored for the old ones are not taken for them
+    g.rebuilt[0].expand([0], g.rng)
+    assert not (set(g.rebuilt[0].graph.nodes) - {"v0", "vT"}) & old_names
+    # at most restart_unmatched times, and 0 turns it off
+    g = make_grounder("a;b", restart_unmatched=0)
+    _close_as(g, [0], leaf=False)
+    assert not g._restart_if_unmatched()
+    state = make_grounder("a;b").state_dict()
+    assert state["meta"]["restarts"] == 0
+    # run() goes on with the new tree instead of stopping at the closed one
+    torch.set_num_threads(1)
+    g = make_grounder("a;b")
+    _close_as(g, [0], leaf=False)
+    g.run(1500)
+    assert g.restarts == 1 and g.env_steps >= 1500

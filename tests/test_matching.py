@@ -5,6 +5,7 @@ from __future__ import annotations
 import networkx as nx
 
 from gstlo_cli.ground.matching import (
+    erase_states,
     grounding_accuracy,
     match,
     naming_accuracy,
@@ -169,3 +170,54 @@ def test_following_stays_cheap_on_a_seven_symbol_and_task_and_says_when_it_guess
     small = _Task(compile_fsm("(a;b)|c"))
     assert small.following(("a",)) == {"b", "c"} and not small.budget_hit
     assert matching.EXTENDS_BUDGET > 0
+
+
+def test_a_spurious_state_is_read_as_no_symbol():
+    # a;b;c rebuilt with the cell before a (state 3) as an important state of its own: four
+    # states for three symbols, so no one-to-one map fits; reading 3 as no symbol does.
+    rebuilt = tree([("v0", "n1s3"), ("n1s3", "n2s0"), ("n2s0", "n3s1"), ("n3s1", "n4s2")], ["n4s2"])
+    task = compile_fsm("a;b;c")
+    assert not match([rebuilt], [task], erase=False).fits
+    m = match([rebuilt], [task])
+    # The chain alone cannot say which of its four states is the extra one: each is.
+    assert m.erased == 1 and len(m.labelings) == 4
+    assert {0: "a", 1: "b", 2: "c"} in m.labelings and {3: "a", 1: "b", 2: "c"} in m.labelings
+    assert m.named() == {} and not m.unambiguous
+    assert abs(naming_accuracy(m, {0: {"a"}, 1: {"b"}, 2: {"c"}, 3: set()}) - 0.5) < 1e-9
+    # The stored runs can: one reached a from another side (without 3) and succeeded.
+    runs = [([[], [3], [0], [1], [2]], True), ([[], [0], [], [1], [2]], True)]
+    runs += [([[], [3], [1]], False)]
+    rank(m, [task], [runs])
+    assert m.best() == {0: "a", 1: "b", 2: "c"} and max(m.scores) == 1.0
+    # a labeling that fits as it is erases nothing
+    plain = tree([("v0", "n1s0"), ("n1s0", "n2s1"), ("n2s1", "n3s2")], ["n3s2"])
+    assert match([plain], [task]).erased == 0
+
+
+def test_erasing_merges_siblings_and_keeps_ambiguity():
+    # (a|b);c: v0 -> X -> a -> c and v0 -> a -> c, v0 -> b -> c. Without X the two a-nodes
+    # are one; a and b still cannot be told apart.
+    edges = [("v0", "n1s3"), ("n1s3", "n2s0"), ("n2s0", "n3s2"), ("v0", "n4s0"),
+             ("n4s0", "n5s2"), ("v0", "n6s1"), ("n6s1", "n7s2")]  # fmt: skip
+    graph, frontier = tree(edges, ["n3s2", "n5s2", "n7s2"])
+    view, view_frontier = erase_states(graph, frontier, {3})
+    states = {n: view.nodes[n].get("state") for n in view}
+    children = {states[c]: c for c in view.successors("v0")}
+    assert sorted(children) == [0, 1] and view_frontier == []
+    # the two c-nodes under the merged a-node are one, joined to vT
+    (c_node,) = view.successors(children[0])
+    assert states[c_node] == 2 and list(view.successors(c_node)) == ["vT"]
+    m = match([(graph, frontier)], [compile_fsm("(a|b);c")])
+    assert m.erased == 1
+    assert sorted(map(sorted, (lab.items() for lab in m.labelings))) == [
+        [(0, "a"), (1, "b"), (2, "c")],
+        [(0, "b"), (1, "a"), (2, "c")],
+    ]
+    assert m.named() == {"c": 2}
+
+
+def test_erasing_a_node_of_the_frontier_puts_its_parent_back():
+    graph, frontier = tree([("v0", "n1s3"), ("v0", "n2s0")], [], frontier=["n1s3", "n2s0"])
+    view, view_frontier = erase_states(graph, frontier, {3})
+    assert list(view.successors("v0")) == ["n2s0"]
+    assert view_frontier == ["n2s0", "v0"]

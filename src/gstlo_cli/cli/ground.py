@@ -247,6 +247,7 @@ def _json_summary(summary: dict[str, Any]) -> dict[str, Any]:
         "candidates",
         "unambiguous",
         "rebuilt_complete",
+        "matching_erased",
         "important_states",
         "important_state_table",
         "tasks",
@@ -267,6 +268,8 @@ def _print_result(session, summary: dict[str, Any]) -> None:
 
     g = session.grounder
     best = {int(k): v for k, v in summary.get("best_labeling", {}).items()}
+    erased = int(summary.get("matching_erased") or 0)
+    unnamed = "none" if erased and best else "?"
     for k, (task, rebuilt) in enumerate(zip(session.job.tasks, g.rebuilt, strict=True)):
         fsm = g.task_fsms[k]
         corr = node_correspondence(rebuilt.graph, fsm, best)
@@ -285,7 +288,7 @@ def _print_result(session, summary: dict[str, Any]) -> None:
             if node in rebuilt.frontier:
                 flags.append("frontier")
             label = (
-                f"{node}: state {state} = {best.get(state, '?')}  ~ task "
+                f"{node}: state {state} = {best.get(state, unnamed)}  ~ task "
                 f"{','.join(corr.get(node, [])) or '-'} {' '.join(flags)}"
             )
             nodes[node] = nodes.get(parent, tree).add(label)
@@ -316,6 +319,11 @@ def _print_result(session, summary: dict[str, Any]) -> None:
         f"env steps {summary['env_steps']:,}  wall {summary['wall_seconds']:.0f} s  "
         f"run {summary['run_dir']}"
     )
+    if erased:
+        console.print(
+            f"no labeling fits every important state: each fitting one reads {erased} of them "
+            "as no symbol"
+        )
     if not summary.get("unambiguous"):
         console.print(
             "not every symbol is grounded and named unambiguously"

@@ -104,6 +104,7 @@ class Session:
         self.recorder = TruthRecorder(self.symbols)
         self.grounder = Grounder(self.vec_envs, job.tasks, config, job.seed, self.recorder)
         self.started = time.perf_counter()
+        self._matching_cache: tuple[Any, Any] | None = None
 
     def close(self) -> None:
         for env in self.vec_envs:
@@ -191,7 +192,18 @@ class Session:
 
         g = self.grounder
         rebuilt = [(r.graph, r.frontier) for r in g.rebuilt]
-        matching = match(rebuilt, g.task_fsms)
+        # The trees change only when a node is expanded, and matching with erasure (several
+        # matchings when nothing fits as it is) would otherwise run at every metrics step.
+        key = tuple(
+            (tuple(sorted(graph.edges)), tuple(sorted(
+                (n, d.get("state")) for n, d in graph.nodes(data=True))), tuple(frontier))
+            for graph, frontier in rebuilt
+        )  # fmt: skip
+        if self._matching_cache is not None and self._matching_cache[0] == key:
+            matching = self._matching_cache[1]
+        else:
+            matching = match(rebuilt, g.task_fsms)
+            self._matching_cache = (key, matching)
         truth = {i: self.recorder.truth_of_important(i) for i in range(len(g.S_I))}
         candidates = matching.candidates()
         consistency = None
@@ -217,6 +229,7 @@ class Session:
             "labelings_fitting": len(matching.labelings),
             "matching_exact": matching.exact,
             "matching_approximate": matching.approximate,
+            "matching_erased": matching.erased,
             "rebuilt_complete": matching.complete,
             "named": len(named),
             "symbols": len(all_symbols),

@@ -28,6 +28,7 @@ apart) goes away. Every fitting labeling is returned; nothing is guessed.
 
 from __future__ import annotations
 
+import dataclasses
 import weakref
 from collections.abc import Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -40,6 +41,9 @@ END = None  # the "next symbol" that stands for reaching vT
 
 #: Stop the search after this many fitting labelings (reported as truncated).
 MAX_LABELINGS = 10_000
+
+#: Sets of important states ``match(erase=True)`` tries to read as no symbol, at most.
+MAX_ERASURES = 2_000
 
 #: Words ``_Task._extends`` may try for one symbol after one prefix before it takes the
 #: symbol as observable there (reported as ``Matching.approximate``).
@@ -233,6 +237,9 @@ class Matching:
     """Some "may follow" answer was taken as true when its search ran out (``_Task``)."""
     scores: list[float] = field(default_factory=list)
     """Agreement with the stored trajectories per labeling (see ``rank``), when known."""
+    erased: int = 0
+    """Important states each labeling reads as no symbol (``match(erase=True)``): 0 when some
+    one-to-one map of every state fits. A state left out of a labeling is named nothing."""
 
     @property
     def fits(self) -> bool:
@@ -277,19 +284,35 @@ def match(
     *,
     exact_children: bool | None = None,
     max_labelings: int = MAX_LABELINGS,
+    erase: bool = True,
+    max_erasures: int = MAX_ERASURES,
 ) -> Matching:
     """All labelings under which ``rebuilt[i]`` (graph, frontier) fits ``tasks[i]``.
 
     ``exact_children=None`` tries the exact reading first and falls back to the weaker one when
     nothing fits (``Matching.exact`` tells which).
+
+    ``erase`` (see ``Matching.erased``): when no labeling fits, the fewest important states are
+    read as *no symbol* (the cells next to a letter that discovery also took), each rebuilt FSM
+    is read without them (``erase_states``), and the labelings that fit then are returned. At
+    most ``max_erasures`` sets of states are tried (``Matching.truncated`` when the search
+    stopped there).
     """
     if len(rebuilt) != len(tasks):
         raise ValueError(f"{len(rebuilt)} rebuilt FSMs for {len(tasks)} tasks")
-    if exact_children is None:
-        result = match(rebuilt, tasks, exact_children=True, max_labelings=max_labelings)
+    if erase:
+        result = match(rebuilt, tasks, exact_children=exact_children, max_labelings=max_labelings,
+                       erase=False)  # fmt: skip
         if result.fits:
             return result
-        return match(rebuilt, tasks, exact_children=False, max_labelings=max_labelings)
+        return _match_erasing(rebuilt, tasks, result, exact_children, max_labelings, max_erasures)
+    if exact_children is None:
+        result = match(rebuilt, tasks, exact_children=True, max_labelings=max_labelings,
+                       erase=False)  # fmt: skip
+        if result.fits:
+            return result
+        return match(rebuilt, tasks, exact_children=False, max_labelings=max_labelings,
+                     erase=False)  # fmt: skip
 
     views = [_task_of(t) for t in tasks]
     trees = [_tree_view(g, f) for g, f in rebuilt]
@@ -361,6 +384,93 @@ def match(
         truncated=truncated,
         approximate=any(v.budget_hit for v in views),
     )
+
+
+def erase_states(
+    graph: nx.DiGraph, frontier: Collection[str], erased: Collection[int]
+) -> tuple[nx.DiGraph, list[str]]:
+    """The rebuilt FSM read with the important states ``erased`` taken as no symbol.
+
+    A node whose state is erased is contracted into its parent: its children become the
+    parent's, its edge to ``vT`` the parent's, and a parent that gains the children of a node
+    still in the frontier goes back to the frontier (its children are not all known). Siblings
+    that then carry the same state are merged (children joined; in the frontier if either is).
+    """
+    start, end = initial_node(graph), accepting_node(graph)
+    erased = set(erased)
+    open_nodes = set(frontier) | {n for n, d in graph.nodes(data=True) if d.get("frontier")}
+    out = nx.DiGraph(**graph.graph)
+    out.add_node(start, **{k: v for k, v in graph.nodes[start].items() if k != "frontier"})
+    out.add_node(end, **{k: v for k, v in graph.nodes[end].items() if k != "frontier"})
+    new_frontier: set[str] = set()
+
+    def visit(node: str, into: str) -> None:
+        # Fold the children of ``node`` (erased, or kept as ``into``) into ``into``.
+        if node in open_nodes:
+            new_frontier.add(into)
+        for child in graph.successors(node):
+            if child == end:
+                out.add_edge(into, end)
+                continue
+            state = int(graph.nodes[child]["state"])
+            if state in erased:
+                visit(child, into)
+                continue
+            same = [c for c in out.successors(into) if c != end and out.nodes[c]["state"] == state]
+            if same:
+                target = same[0]
+            else:
+                target = child
+                out.add_node(child, state=state)
+                out.add_edge(into, child)
+            visit(child, target)
+
+    visit(start, start)
+    return out, sorted(new_frontier)
+
+
+def _match_erasing(
+    rebuilt: Sequence[tuple[nx.DiGraph, Collection[str]]],
+    tasks: Sequence[nx.DiGraph],
+    unerased: Matching,
+    exact_children: bool | None,
+    max_labelings: int,
+    max_erasures: int,
+) -> Matching:
+    """``match(erase=True)`` when nothing fits as it is: the fewest states read as no symbol.
+
+    Sets of ``k`` states are tried for ``k = 1, 2, ...`` (at least as many as there are states
+    beyond the symbols); the first ``k`` at which some labeling fits gives every labeling that
+    fits with some ``k``-set erased (the exact reading first, as ``match``).
+    """
+    import itertools
+
+    states, symbols = unerased.states, unerased.symbols
+    tried = 0
+    for k in range(max(1, len(states) - len(symbols)), len(states)):
+        found: list[tuple[bool, dict[int, str], bool]] = []
+        for erased in itertools.combinations(states, k):
+            if tried >= max_erasures:
+                return dataclasses.replace(unerased, truncated=True)
+            tried += 1
+            views = [erase_states(g, f, erased) for g, f in rebuilt]
+            got = match(views, tasks, exact_children=exact_children,
+                        max_labelings=max_labelings, erase=False)  # fmt: skip
+            found += [(got.exact, lab, got.approximate) for lab in got.labelings]
+        if found:
+            exact = any(e for e, _, _ in found)
+            labelings = [lab for e, lab, _ in found if e == exact]
+            return Matching(
+                symbols=symbols,
+                states=states,
+                labelings=labelings[:max_labelings],
+                complete=unerased.complete,
+                exact=exact,
+                truncated=len(labelings) > max_labelings,
+                approximate=any(a for _, _, a in found),
+                erased=k,
+            )
+    return unerased
 
 
 _TASKS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()

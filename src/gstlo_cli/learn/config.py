@@ -159,6 +159,15 @@ class LearnerConfig(ConfigFile):
     reopen_reset_policy: bool = True
     """Re-initialise pi_exp when a node is reopened (the old policy heads straight for the
     known children); False keeps training the old one on the new reward."""
+    restart_unmatched: int = 3
+    """Rebuild again, at most this many times, when every task's tree is closed but no
+    labeling fits them under the exact reading of the matching (a complete tree that holds
+    every task word; ``ground.matching``), and the budget is not spent: the trees so far are
+    kept in the log (event ``restarted``), pi_exp is re-initialised, and a fresh tree grows
+    from ``v0`` with ``S_I``, the FF heads, ``f_theta`` and the buffers kept (paper silent: it
+    stops when the tree is complete). 0 stops at the first complete tree, as before
+    2026-12-15; the 9 x 9 run of ``(g&e|d&b)&a&c|f`` stopped so at 185 k of its 1 M steps
+    with 3 letters of 7 found."""
     max_important_states: int | None = None
     """Size of S_I (and of the FF heads); None: twice the number of task symbols, at least that
     number + 2. The spare heads are for states that are no symbols: a 9 x 9 run of
@@ -192,6 +201,8 @@ class LearnerConfig(ConfigFile):
         _positive(self, "", ["min_positive_per_node", "leaf_min_arrivals", "max_node_trajectories"])
         _positive(self, "", ["max_stale_trajectories"])
         _positive(self, "", ["buffer_capacity_states", "max_episode_steps", "metrics_every"])
+        if self.restart_unmatched < 0:
+            raise ConfigError("restart_unmatched", "must be >= 0 (0 turns it off)")
         _unit_interval(self, "", ["similarity", "leaf_fraction"])
         if self.ff_final_updates < 0:
             raise ConfigError("ff_final_updates", "must be >= 0")

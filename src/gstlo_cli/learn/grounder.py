@@ -262,6 +262,8 @@ class Grounder:
         self._node_stats = [{"arrivals": 0, "leaf_hits": 0, "positives": 0} for _ in tasks]
         self._pending: list[list[ImportantState]] = [[] for _ in tasks]
         self._ff_finished = False
+        self.restarts = 0
+        """Times the trees were grown again (``restart_unmatched``)."""
         self._losses: dict[str, float] = {}
         self._runs: list[_TaskRun] | None = None
         self._period = cfg.train_every * sum(int(e.num_envs) for e in envs)
@@ -342,7 +344,11 @@ class Grounder:
         if self._runs is None:
             self._reset_all()
         try:
-            while self.env_steps < max_env_steps and not self.done:
+            while self.env_steps < max_env_steps:
+                if self.done and not self._restart_if_unmatched():
+                    break
+                if self._runs is None:  # the trees were grown again
+                    self._reset_all()
                 if should_stop is not None and should_stop():
                     break
                 for k in range(len(self.tasks)):
@@ -364,6 +370,32 @@ class Grounder:
         finally:
             self._wall += time.perf_counter() - start
         return self.metrics()
+
+    def _restart_if_unmatched(self) -> bool:
+        """``restart_unmatched``: when the closed trees fit no labeling exactly, grow new ones.
+
+        Uses the task FSMs and the learner's own trees only (``ground.matching.match``, no
+        erasure): nothing the evaluator knows. True when the trees were replaced.
+        """
+        if self.restarts >= self.config.restart_unmatched:
+            return False
+        from gstlo_cli.ground.matching import match
+
+        rebuilt = [(r.graph, r.frontier) for r in self.rebuilt]
+        if match(rebuilt, self.task_fsms, exact_children=True, erase=False).fits:
+            return False
+        self.restarts += 1
+        for k, old in enumerate(self.rebuilt):
+            self._event(k, "restarted", attempt=self.restarts, tree=old.to_json())
+            fresh = RebuiltFSM(self.config.rounds_without_discovery)
+            fresh._next_id = old._next_id  # new node names: stored runs keep their old nodes
+            self.rebuilt[k] = fresh
+            if self.explorers:
+                self.explorers[k].reset()
+            self._new_working_node(k)
+        self._ff_finished = False
+        self.restart_episodes()
+        return True
 
     def restart_episodes(self) -> None:
         """Abandon the episodes in progress and reset every environment (see module docstring)."""
@@ -892,6 +924,7 @@ class Grounder:
             ],
             "rng": self.rng.bit_generator.state,
             "ff_finished": self._ff_finished,
+            "restarts": self.restarts,
             "wall_seconds": self._wall,
             "log": list(self.log),
         }
@@ -944,6 +977,7 @@ class Grounder:
         ]
         self.rng.bit_generator.state = meta["rng"]
         self._ff_finished = bool(meta.get("ff_finished", False))
+        self.restarts = int(meta.get("restarts", 0))
         self._wall = float(meta["wall_seconds"])
         self.log = list(meta["log"])
         self.representation.load_state_dict(state["representation"])
