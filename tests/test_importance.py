@@ -415,3 +415,17 @@ def test_among_equally_small_covers_the_one_reaching_more_runs_wins():
     )
     assert [names[j] for j in rule("coverage").next] == ["a"]
     assert [names[j] for j in rule("earliest").next] == ["X"]
+
+
+def test_lift_keeps_what_successes_visit_more_often_than_failures():
+    from gstlo_cli.learn.importance import lift
+
+    # row 1: the letter, in every success and 1 failure of 4; row 2: the route cell every run
+    # takes; row 3: visited by failures only.
+    pos = [np.array([0, 2, 1, 4]), np.array([0, 2, 5, 1]), np.array([0, 2, 1, 2, 1])]
+    neg = [np.array([0, 2, 3]), np.array([0, 2, 5, 3]), np.array([0, 2, 1]), np.array([0, 3])]
+    gain = lift(6, pos, neg)
+    assert np.allclose(gain[[1, 2, 3]], [1 - 0.25, 1 - 0.75, -0.75])
+    assert gain[1] >= 0.5 > gain[2]
+    # without failures, the fraction of successes that visit the row
+    assert np.allclose(lift(6, pos, [])[[1, 4]], [1.0, 1 / 3]) and lift(6, [], []).sum() == 0

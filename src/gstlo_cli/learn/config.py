@@ -223,7 +223,9 @@ class LearnerConfig(ConfigFile):
         if r.steps_per_round < 0 or r.warmup_steps < 0:
             raise ConfigError("representation.steps_per_round", "steps must be >= 0")
         i = self.importance
-        _unit_interval(i, "importance.", ["gamma", "kappa", "coverage", "peak_fraction"])
+        _unit_interval(
+            i, "importance.", ["gamma", "kappa", "coverage", "peak_fraction", "min_lift"]
+        )
         _positive(i, "importance.", ["pairs_per_step", "max_trajectories", "min_positive"])
         if i.max_cover_size is not None and i.max_cover_size < 1:
             raise ConfigError("importance.max_cover_size", "must be >= 1 or none")

@@ -83,6 +83,7 @@ from gstlo_cli.learn.buffers import Trajectory, TrajectoryBuffer, choose, sample
 from gstlo_cli.learn.config import LearnerConfig
 from gstlo_cli.learn.importance import (
     Importance,
+    lift,
     next_states,
     peaks,
     segment_exponents,
@@ -673,6 +674,9 @@ class Grounder:
             values = imp.values(table)
             # Peaks of L_omega along the positives only (peak_fraction; 0 keeps every state).
             in_pos = in_pos[peaks(values, ids[: len(pos)], icfg.peak_fraction)[in_pos]]
+            if icfg.min_lift > 0:
+                gain = lift(len(table), ids[: len(pos)], ids[len(pos) :])
+                in_pos = in_pos[gain[in_pos] >= icfg.min_lift]
             old = (fsm.path_states(node) if node != "v0" else []) + list(known or [])
             exclude = self._si_emb[old] if old else None
             chosen = in_pos[

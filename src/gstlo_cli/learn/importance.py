@@ -21,6 +21,11 @@ Decisions (the paper is silent or the probe of DESIGN.md section 5 showed a need
   come *before* the subgoal on the way to it (and the subgoal that completes the task is the
   final state, which a cover does not count), the cover rule chose them (the 9 x 9 run of
   ``(f|a|d)&(b|g|c;e)`` expanded ``v0`` into two cells next to ``e``).
+- Lift (``min_lift``, default 0, off): a candidate must also be visited by at least
+  ``min_lift`` more of the node's positive trajectories (as a fraction) than of its negative
+  ones. Eq. 5 with the L1 penalty on the table's mean saturates: every state that positives
+  visit a little more often than negatives ends near 1, and the cells of the route that
+  every run takes from the node, successful or not, passed ``kappa`` like the letters.
 - Tried and not kept: making every state on which two positives ended a candidate, whatever
   ``L_omega`` gives it (the success bit says the task was completed there, while eq. 5 may
   credit the cell before it more: 0.997 against 0.0 for ``c`` in a 7 x 7 run of ``(a;b)|c``).
@@ -148,6 +153,9 @@ class ImportanceConfig:
     peak_fraction: float = 0.5
     """A candidate must be a local maximum of L_omega along the positive trajectories in at
     least this fraction of its visits (module docstring); 0 turns the test off."""
+    min_lift: float = 0.0
+    """A candidate must be visited by a larger fraction of the node's positive trajectories
+    than of its negative ones, by at least this much (module docstring); 0 turns it off."""
     skip_early_endings: bool = True
     """Leave out of a continuing cover the positives that end with no candidate on the way at
     a depth where the task cannot end (module docstring)."""
@@ -576,6 +584,20 @@ def _covers(hits: np.ndarray, k: int, coverage: float) -> list[tuple[tuple[int, 
         c = u.bit_count()
         if c >= need:
             out.append((s, c / n_t))
+    return out
+
+
+def lift(n_rows: int, positive: list[np.ndarray], negative: list[np.ndarray]) -> np.ndarray:
+    """float [n_rows]: fraction of ``positive`` sequences (row ids) that visit each row minus
+    the fraction of ``negative`` ones (``min_lift``)."""
+    out = np.zeros(n_rows, dtype=np.float64)
+    for seqs, sign in ((positive, 1.0), (negative, -1.0)):
+        if not seqs:
+            continue
+        seen = np.zeros(n_rows, dtype=np.float64)
+        for seq in seqs:
+            seen[np.unique(np.asarray(seq, dtype=np.int64))] += 1.0
+        out += sign * seen / len(seqs)
     return out
 
 
