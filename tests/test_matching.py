@@ -221,3 +221,53 @@ def test_erasing_a_node_of_the_frontier_puts_its_parent_back():
     view, view_frontier = erase_states(graph, frontier, {3})
     assert list(view.successors("v0")) == ["n2s0"]
     assert view_frontier == ["n2s0", "v0"]
+
+
+def _agreement_step_by_step(labeling, fsm, trajectories):
+    """The definition: the task monitor over every step of every trajectory."""
+    from gstlo_cli.tl.monitor import Monitor
+
+    agree = 0
+    for states_per_step, success in trajectories:
+        monitor = Monitor(fsm)
+        completed_at = None
+        for t, states in enumerate(states_per_step, start=1):
+            labels = [labeling[s] for s in states if s in labeling]
+            if t == 1:
+                monitor.reset(labels)
+            elif monitor.step(labels):
+                completed_at = t
+                break
+        agree += (completed_at == len(states_per_step)) if success else (completed_at is None)
+    return agree / len(trajectories)
+
+
+def test_trajectory_agreement_equals_the_monitor_step_by_step():
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    for formula in ("a;b;c", "(a|b);c", "a&b&c", "(a;b)|c", "a;(b|c)&d"):
+        fsm = compile_fsm(formula)
+        trajectories = []
+        for _ in range(300):
+            n = int(rng.integers(1, 14))
+            # mostly single states, some empty steps, repeats, and two states at once
+            steps = []
+            for _ in range(n):
+                u = rng.random()
+                if u < 0.35:
+                    steps.append([])
+                elif u < 0.45 and steps:
+                    steps.append(list(steps[-1]))
+                elif u < 0.5:
+                    steps.append(sorted({int(rng.integers(0, 6)), int(rng.integers(0, 6))}))
+                else:
+                    steps.append([int(rng.integers(0, 6))])
+            trajectories.append((steps, bool(rng.random() < 0.5)))
+        symbols = sorted(set(formula) - set(";|&()"))
+        for _ in range(20):
+            states = rng.permutation(6)[: len(symbols) + 1].tolist()
+            labeling = dict(zip(states, [*symbols, symbols[0]][: len(states)], strict=True))
+            labeling.pop(states[-1]) if rng.random() < 0.5 else None
+            want = _agreement_step_by_step(labeling, fsm, trajectories)
+            assert trajectory_agreement(labeling, fsm, trajectories) == want, (formula, labeling)

@@ -498,23 +498,86 @@ def trajectory_agreement(
     at its last state, a failure must not complete. The true labeling agrees on every trajectory
     of a deterministic environment.
     """
-    from gstlo_cli.tl.monitor import Monitor
+    return _CompiledRuns(list(trajectories)).agreement(labeling, formula_fsm)
 
-    total = agree = 0
-    for states_per_step, success in trajectories:
-        monitor = Monitor(formula_fsm)
-        completed_at = None
-        for t, states in enumerate(states_per_step, start=1):
-            labels = [labeling[s] for s in states if s in labeling]
-            if t == 1:
-                monitor.reset(labels)
-            elif monitor.step(labels):
-                completed_at = t
-                break
-        n = len(states_per_step)
-        total += 1
-        agree += (completed_at == n) if success else (completed_at is None)
-    return agree / total if total else 1.0
+
+class _CompiledRuns:
+    """Stored trajectories in the form the monitor needs, for many labelings at once.
+
+    The monitor (``tl.monitor``) does nothing at a state with no labels, and a state with the
+    labels of the step before (not the first step, which only ``reset`` reads) changes nothing
+    either. So a trajectory is kept as its first step's states, then only the steps whose
+    states differ from the last kept ones, with their times; every labeling is then run over
+    all trajectories at once with ``BatchMonitor``. A labeling costs a few dozen batched steps
+    instead of a Python loop over every step of every trajectory (``rank`` scores thousands of
+    labelings when matching erases states).
+    """
+
+    def __init__(self, trajectories: Sequence[tuple[Sequence[Iterable[int]], bool]]) -> None:
+        import numpy as np
+
+        firsts, events, times = [], [], []
+        self.n_steps = np.array([len(s) for s, _ in trajectories], dtype=np.int64)
+        self.success = np.array([bool(ok) for _, ok in trajectories], dtype=bool)
+        for states_per_step, _ in trajectories:
+            steps = [tuple(sorted(set(x))) for x in states_per_step]
+            firsts.append(steps[0] if steps else ())
+            ev, tt, last = [], [], None
+            for t, here in enumerate(steps[1:], start=2):
+                if here and here != last:
+                    ev.append(here)
+                    tt.append(t)
+                if here:
+                    last = here
+            events.append(ev)
+            times.append(tt)
+        n = len(trajectories)
+        width = max([len(f) for f in firsts] + [len(x) for ev in events for x in ev] + [1])
+        length = max([len(ev) for ev in events] + [1])
+        self.first = np.full((n, width), -1, dtype=np.int64)
+        self.events = np.full((n, length, width), -1, dtype=np.int64)
+        self.times = np.zeros((n, length), dtype=np.int64)
+        for i, (f, ev, tt) in enumerate(zip(firsts, events, times, strict=True)):
+            self.first[i, : len(f)] = f
+            for j, x in enumerate(ev):
+                self.events[i, j, : len(x)] = x
+            self.times[i, : len(tt)] = tt
+        top = max(int(self.first.max(initial=-1)), int(self.events.max(initial=-1)))
+        self.n_states = top + 1
+
+    def agreement(self, labeling: Mapping[int, str], formula_fsm: nx.DiGraph) -> float:
+        import numpy as np
+
+        from gstlo_cli.tl.monitor import BatchMonitor
+
+        n = len(self.success)
+        if not n:
+            return 1.0
+        monitor = BatchMonitor(formula_fsm, n)
+        column = {s: i for i, s in enumerate(monitor.symbols)}
+        col = np.full(self.n_states + 1, -1, dtype=np.int64)  # the last entry stands for -1
+        for state, symbol in labeling.items():
+            if 0 <= state < self.n_states and symbol in column:
+                col[state] = column[symbol]
+        n_sym = len(monitor.symbols)
+
+        def labels(states: np.ndarray) -> np.ndarray:
+            # states: int [n, width] (-1 pad) -> bool [n, symbols]
+            cols = col[np.where(states >= 0, states, self.n_states)]
+            out = np.zeros((n, n_sym + 1), dtype=bool)
+            rows = np.repeat(np.arange(n), cols.shape[1])
+            out[rows, np.where(cols >= 0, cols, n_sym).ravel()] = True
+            return out[:, :n_sym]
+
+        monitor.reset(labels(self.first))
+        completed_at = np.zeros(n, dtype=np.int64)
+        for j in range(self.events.shape[1]):
+            done = monitor.step(labels(self.events[:, j]))
+            new = done & (completed_at == 0)
+            completed_at[new] = self.times[new, j]
+        reached = (completed_at == self.n_steps) & (completed_at > 0)
+        agree = np.where(self.success, reached, completed_at == 0)
+        return float(agree.mean())
 
 
 def rank(
@@ -523,13 +586,14 @@ def rank(
     trajectories_per_task: Sequence[Sequence[tuple[Sequence[Iterable[int]], bool]]],
 ) -> Matching:
     """Score every fitting labeling by its mean agreement with the stored trajectories."""
+    compiled = [
+        (fsm, _CompiledRuns(list(trajs)))
+        for fsm, trajs in zip(task_fsms, trajectories_per_task, strict=True)
+        if trajs
+    ]
     scores = []
     for labeling in matching.labelings:
-        parts = [
-            trajectory_agreement(labeling, fsm, trajs)
-            for fsm, trajs in zip(task_fsms, trajectories_per_task, strict=True)
-            if trajs
-        ]
+        parts = [runs.agreement(labeling, fsm) for fsm, runs in compiled]
         scores.append(sum(parts) / len(parts) if parts else 1.0)
     matching.scores = scores
     return matching
