@@ -26,6 +26,11 @@ Decisions (the paper is silent or the probe of DESIGN.md section 5 showed a need
   ones. Eq. 5 with the L1 penalty on the table's mean saturates: every state that positives
   visit a little more often than negatives ends near 1, and the cells of the route that
   every run takes from the node, successful or not, passed ``kappa`` like the letters.
+  Tried at 0.2 and not kept: on the 9 x 9 / 7-letter protocol (seed 0) the first three tasks
+  ended at 0.43, 0.57 and 0.57 against 1.00, 0.71 and 0.57 without it. Where ``pi_exp``
+  finishes from a node almost every time, the few (or borrowed) failures pass the next letter
+  about as often as the successes, and the node of ``g`` in ``(f|a|d)&(b|g|c;e)`` was given up
+  on with 3,974 successes and no candidate left.
 - Tried and not kept: making every state on which two positives ended a candidate, whatever
   ``L_omega`` gives it (the success bit says the task was completed there, while eq. 5 may
   credit the cell before it more: 0.997 against 0.0 for ``c`` in a 7 x 7 run of ``(a;b)|c``).
