@@ -29,7 +29,7 @@ Decisions (the paper is silent or the probe of DESIGN.md section 5 showed a need
   Tried at 0.2 and not kept: on the 9 x 9 / 7-letter protocol (seed 0) the first three tasks
   ended at 0.43, 0.57 and 0.57 against 1.00, 0.71 and 0.57 without it. Where ``pi_exp``
   finishes from a node almost every time, the few (or borrowed) failures pass the next letter
-  about as often as the successes, and the node of ``g`` in ``(f|a|d)&(b|g|c;e)`` was given up
+  about as often as the successes, and the node of ``e`` in ``(f|a|d)&(b|g|c;e)`` was given up
   on with 3,974 successes and no candidate left.
 - Tried and not kept: making every state on which two positives ended a candidate, whatever
   ``L_omega`` gives it (the success bit says the task was completed there, while eq. 5 may
