@@ -195,10 +195,13 @@ class Session:
         # The trees change only when a node is expanded, and matching with erasure (several
         # matchings when nothing fits as it is) would otherwise run at every metrics step.
         key = tuple(
-            (tuple(sorted(graph.edges)), tuple(sorted(
-                (n, d.get("state")) for n, d in graph.nodes(data=True))), tuple(frontier))
+            (
+                tuple(sorted(graph.edges)),
+                tuple(sorted((n, d.get("state", -1)) for n, d in graph.nodes(data=True))),
+                tuple(frontier),
+            )
             for graph, frontier in rebuilt
-        )  # fmt: skip
+        )
         if self._matching_cache is not None and self._matching_cache[0] == key:
             matching = self._matching_cache[1]
         else:

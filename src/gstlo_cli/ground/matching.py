@@ -301,18 +301,19 @@ def match(
     if len(rebuilt) != len(tasks):
         raise ValueError(f"{len(rebuilt)} rebuilt FSMs for {len(tasks)} tasks")
     if erase:
-        result = match(rebuilt, tasks, exact_children=exact_children, max_labelings=max_labelings,
-                       erase=False)  # fmt: skip
+        result = match(
+            rebuilt, tasks, exact_children=exact_children, max_labelings=max_labelings, erase=False
+        )
         if result.fits:
             return result
         return _match_erasing(rebuilt, tasks, result, exact_children, max_labelings, max_erasures)
     if exact_children is None:
-        result = match(rebuilt, tasks, exact_children=True, max_labelings=max_labelings,
-                       erase=False)  # fmt: skip
+        result = match(
+            rebuilt, tasks, exact_children=True, max_labelings=max_labelings, erase=False
+        )
         if result.fits:
             return result
-        return match(rebuilt, tasks, exact_children=False, max_labelings=max_labelings,
-                     erase=False)  # fmt: skip
+        return match(rebuilt, tasks, exact_children=False, max_labelings=max_labelings, erase=False)
 
     views = [_task_of(t) for t in tasks]
     trees = [_tree_view(g, f) for g, f in rebuilt]
@@ -454,8 +455,13 @@ def _match_erasing(
                 return dataclasses.replace(unerased, truncated=True)
             tried += 1
             views = [erase_states(g, f, erased) for g, f in rebuilt]
-            got = match(views, tasks, exact_children=exact_children,
-                        max_labelings=max_labelings, erase=False)  # fmt: skip
+            got = match(
+                views,
+                tasks,
+                exact_children=exact_children,
+                max_labelings=max_labelings,
+                erase=False,
+            )
             found += [(got.exact, lab, got.approximate) for lab in got.labelings]
         if found:
             exact = any(e for e, _, _ in found)

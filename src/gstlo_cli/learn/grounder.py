@@ -38,6 +38,13 @@ Decisions where the paper is vague are documented on ``LearnerConfig`` fields an
   node's state, it visited none of the node's children known then (``Trajectory.novel``).
   Known limit: a branch whose words all pass a known child later (``g`` then ``c`` after
   ``d`` in ``d;(f|c&(g|b|a&e))``, where ``c`` is known) can never be such a success.
+- Growing the trees again (``restart_unmatched``): when every task's tree is closed and no
+  labeling fits them under the exact reading of ``ground.matching`` (the learner may use the
+  task FSMs and its own trees, nothing else), the trees are logged (event ``restarted``) and
+  replaced by fresh ones from ``v0``, ``pi_exp`` is re-initialised, and ``S_I``, the FF heads,
+  ``f_theta`` and the buffers are kept (the paper stops at the first complete tree). Node
+  names go on from the old tree's, so stored runs conditioned on old nodes are never taken
+  for new ones; ``v0`` is the same node in every tree and keeps its runs.
 - Candidates (importance >= kappa) are kept per working node and join ``S_I`` only when the
   node is expanded and they are chosen as its next states, so early spurious candidates never
   take one of the ``|G| + 2`` FF heads.
