@@ -70,6 +70,8 @@ def test_tiny_run_writes_its_run_directory(tmp_path, fast_config, monkeypatch):
     for key in ("accuracy", "naming_accuracy", "env_steps", "wall_seconds", "labeling", "run_dir"):
         assert key in summary
     assert summary["env_steps"] >= 2000 or summary["unambiguous"]
+    # important states read as no symbol by the matching (0 when a one-to-one map fits)
+    assert isinstance(summary["matching_erased"], int) and summary["matching_erased"] >= 0
     assert (result.exit_code == 0) == bool(summary["unambiguous"])
     for name in (
         "run.json", "config.toml", "metrics.jsonl", "checkpoint.pt", "rebuilt_fsm.json",
@@ -95,7 +97,8 @@ def test_resume_ends_where_the_uninterrupted_run_ends(tmp_path, fast_config):
     resumed = ground("--resume", str(tmp_path / "part"), "--steps", "2400", "--json")
     assert resumed.exit_code == whole.exit_code, resumed.output
     a, b = json.loads(whole.stdout), json.loads(resumed.stdout)
-    for key in ("env_steps", "episodes", "accuracy", "naming_accuracy", "important_states"):
+    for key in ("env_steps", "episodes", "accuracy", "naming_accuracy", "important_states",
+                "matching_erased"):  # fmt: skip
         assert a[key] == b[key], key
     strip = ("wall_seconds",)
     ma = [
