@@ -395,9 +395,7 @@ class Grounder:
         self.restarts += 1
         for k, old in enumerate(self.rebuilt):
             self._event(k, "restarted", attempt=self.restarts, tree=old.to_json())
-            fresh = RebuiltFSM(self.config.rounds_without_discovery)
-            fresh._next_id = old._next_id  # new node names: stored runs keep their old nodes
-            self.rebuilt[k] = fresh
+            self.rebuilt[k] = old.grown_again()
             if self.explorers:
                 self.explorers[k].reset()
             self._new_working_node(k)

@@ -118,6 +118,14 @@ class RebuiltFSM:
                 out.append(node)
         return sorted(out, key=lambda n: (self.depth(n), n != V0, n))
 
+    def grown_again(self) -> RebuiltFSM:
+        """A fresh tree (``v0`` working, nothing discovered) with the same ``K`` whose new
+        nodes are named after this tree's last one, so that stored runs conditioned on this
+        tree's nodes are never taken for the new tree's (``restart_unmatched``)."""
+        out = RebuiltFSM(self.K)
+        out._next_id = self._next_id
+        return out
+
     def reopen(self, nodes: list[str], rng: np.random.Generator) -> None:
         """Put ``nodes`` back into the frontier (their children stay); if no node is working,
         draw a new working node."""
