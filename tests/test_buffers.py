@@ -5,7 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gstlo_cli.learn.buffers import Trajectory, TrajectoryBuffer, choose, sample_transitions
+from gstlo_cli.learn.buffers import (
+    Trajectory,
+    TrajectoryBuffer,
+    capacity_for,
+    choose,
+    sample_transitions,
+)
 
 
 def traj(length: int, eid: int, success=False, node="v0", cond=0) -> Trajectory:
@@ -30,6 +36,15 @@ def test_capacity_drops_oldest_first():
     assert buf.n_states == 8 and buf.n_added == 4
     buf.add(traj(30, 9))  # larger than capacity: kept alone
     assert [t.episode_id for t in buf] == [9]
+
+
+def test_capacity_for_limits_states_and_memory():
+    # Letter World 9 x 9 grid: 300,000 states are 70 MiB, under the memory limit
+    assert capacity_for(300_000, 2048.0, (9, 9, 3)) == 300_000
+    # MiniHack's 160 x 160 pixels: 2 GiB hold 27,962 of them, not 300,000 (23 GiB)
+    assert capacity_for(300_000, 2048.0, (160, 160, 3)) == 2048 * 2**20 // (160 * 160 * 3)
+    assert capacity_for(300_000, None, (160, 160, 3)) == 300_000
+    assert capacity_for(300_000, 1e-9, (160, 160, 3)) == 1  # never below one state
 
 
 def test_select_by_node_and_condition():

@@ -270,6 +270,34 @@ def test_config_round_trip_and_errors(tmp_path):
         LearnerConfig.from_dict({"train_every": "5"})
 
 
+def test_buffers_are_bounded_by_memory_as_well_as_states(tmp_path):
+    """``buffer_capacity_mib`` caps B_P and B_N by the bytes of their observations, and the
+    limit survives a checkpoint; None and bad values are read from a config file."""
+    g = make_grounder(buffer_capacity_mib=None)
+    assert g.positive.capacity_states == g.config.buffer_capacity_states
+    mib = 0.01
+    g = make_grounder(buffer_capacity_mib=mib)
+    per_obs = int(np.prod(g.obs_shape))
+    expected = int(mib * 2**20) // per_obs
+    assert expected < g.config.buffer_capacity_states
+    assert g.positive.capacity_states == g.negative.capacity_states == expected
+    g.run(600)
+    held = g.negative.n_states
+    assert len(g.negative) >= 1 and (held <= expected or len(g.negative) == 1)
+    h = make_grounder(buffer_capacity_mib=mib)
+    h.load_state_dict(g.state_dict())
+    assert h.negative.capacity_states == expected
+    path = tmp_path / "c.toml"
+    path.write_text('buffer_capacity_mib = "none"\n')
+    assert LearnerConfig.load(path).buffer_capacity_mib is None
+    path.write_text("buffer_capacity_mib = 512\n")
+    assert LearnerConfig.load(path).buffer_capacity_mib == 512
+    from gstlo_cli.learn.config import ConfigError
+
+    with pytest.raises(ConfigError, match="buffer_capacity_mib"):
+        LearnerConfig.from_dict({"buffer_capacity_mib": 0.0})
+
+
 def test_borrowed_negatives_pass_the_path_in_order():
     """Failures stored for other nodes that pass the working node's path in order are cut
     where they reach its state; the node's own conditioned failures are not borrowed again."""

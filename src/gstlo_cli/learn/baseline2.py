@@ -58,7 +58,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from gstlo_cli.learn.buffers import Trajectory, TrajectoryBuffer
+from gstlo_cli.learn.buffers import Trajectory, TrajectoryBuffer, capacity_for
 from gstlo_cli.learn.config import ConfigError, ConfigFile
 from gstlo_cli.learn.exploration import PPOConfig
 from gstlo_cli.learn.grounder import MetricsHook, Observer, final_obs, success_bits
@@ -98,6 +98,9 @@ class Baseline2Config(ConfigFile):
     """CNN family of Appendix E ("auto": by observation size)."""
     buffer_capacity_states: int = 200_000
     """Observations the trajectory buffer holds at most (oldest trajectories dropped)."""
+    buffer_capacity_mib: float | None = 2048.0
+    """Memory the buffer may take at most, in MiB of observations (None: no limit; see
+    ``LearnerConfig.buffer_capacity_mib``)."""
     exploration: Literal["ppo", "random"] = "ppo"
     """The exploration policy collecting trajectories: recurrent PPO or uniform random."""
     success_reward: float = 10.0
@@ -127,6 +130,8 @@ class Baseline2Config(ConfigFile):
         ):
             if getattr(self, name) < 1:
                 raise ConfigError(name, f"must be >= 1, got {getattr(self, name)!r}")
+        if self.buffer_capacity_mib is not None and not self.buffer_capacity_mib > 0:
+            raise ConfigError("buffer_capacity_mib", "must be > 0 or none")
         if self.lr <= 0:
             raise ConfigError("lr", "must be > 0")
 
@@ -329,7 +334,9 @@ class Baseline2:
                 )
                 for k in range(len(self.tasks))
             ]
-        self.buffer = TrajectoryBuffer(cfg.buffer_capacity_states)
+        self.buffer = TrajectoryBuffer(
+            capacity_for(cfg.buffer_capacity_states, cfg.buffer_capacity_mib, tuple(self.obs_shape))
+        )
         self.env_steps = 0
         self.episodes = 0
         self.retrainings = 0

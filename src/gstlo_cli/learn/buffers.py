@@ -8,8 +8,11 @@ heads reached that node's important state (``cond_index``; -1 when guidance fail
 trajectory is not *conditioned on* the node). Nothing about true labels or positions is stored.
 
 Capacity is counted in stored observations (images), because that is what costs memory; when a
-buffer is full the oldest trajectories are dropped first. Sampling draws from a caller-supplied
-``numpy.random.Generator`` so runs are reproducible.
+buffer is full the oldest trajectories are dropped first. ``capacity_for`` turns a limit in
+states and one in MiB into one capacity for a given observation shape: 300,000 states of a
+Letter World grid (243 bytes each) are 70 MiB, but of MiniHack's 160 x 160 pixels 23 GiB, more
+than this machine has, and every checkpoint writes the buffers. Sampling draws from a
+caller-supplied ``numpy.random.Generator`` so runs are reproducible.
 """
 
 from __future__ import annotations
@@ -99,6 +102,18 @@ class Trajectory:
             stage_indices=np.asarray(d["stage_indices"], dtype=np.int64),
             novel=bool(d.get("novel", False)),
         )
+
+
+def capacity_for(
+    capacity_states: int, capacity_mib: float | None, obs_shape: tuple[int, ...]
+) -> int:
+    """Observations a buffer may hold: at most ``capacity_states``, and at most ``capacity_mib``
+    MiB of uint8 observations of ``obs_shape`` (None: no memory limit); at least 1."""
+    states = int(capacity_states)
+    if capacity_mib is not None:
+        per_obs = max(1, int(np.prod(obs_shape, dtype=np.int64)))
+        states = min(states, int(float(capacity_mib) * 2**20) // per_obs)
+    return max(1, states)
 
 
 class TrajectoryBuffer:

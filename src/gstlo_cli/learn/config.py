@@ -176,6 +176,11 @@ class LearnerConfig(ConfigFile):
     the FF network's output layer)."""
     buffer_capacity_states: int = 300_000
     """Observations each of B_P and B_N holds at most (oldest trajectories dropped)."""
+    buffer_capacity_mib: float | None = 2048.0
+    """Memory each of B_P and B_N may take at most, in MiB of observations (None: no limit).
+    300,000 of MiniHack's 160 x 160 x 3 images are 23 GiB per buffer, more than a 24 GiB
+    machine holds, and a 30 k-step MiniHack run already wrote a 2.5 GB checkpoint; 2 GiB keeps
+    about 28,000 of them (the grids of Letter and Room World never reach it)."""
     max_episode_steps: int = 1000
     """Initial per-environment episode storage; grows if an episode is longer."""
     metrics_every: int = 5000
@@ -201,6 +206,8 @@ class LearnerConfig(ConfigFile):
         _positive(self, "", ["min_positive_per_node", "leaf_min_arrivals", "max_node_trajectories"])
         _positive(self, "", ["max_stale_trajectories"])
         _positive(self, "", ["buffer_capacity_states", "max_episode_steps", "metrics_every"])
+        if self.buffer_capacity_mib is not None and not self.buffer_capacity_mib > 0:
+            raise ConfigError("buffer_capacity_mib", "must be > 0 or none")
         if self.restart_unmatched < 0:
             raise ConfigError("restart_unmatched", "must be >= 0 (0 turns it off)")
         _unit_interval(self, "", ["similarity", "leaf_fraction"])

@@ -86,7 +86,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from gstlo_cli.learn.buffers import Trajectory, TrajectoryBuffer, choose, sample_transitions
+from gstlo_cli.learn.buffers import (
+    Trajectory,
+    TrajectoryBuffer,
+    capacity_for,
+    choose,
+    sample_transitions,
+)
 from gstlo_cli.learn.config import LearnerConfig
 from gstlo_cli.learn.importance import (
     Importance,
@@ -256,8 +262,11 @@ class Grounder:
             for k in range(len(tasks))
         ]
         self.rebuilt = [RebuiltFSM(cfg.rounds_without_discovery) for _ in tasks]
-        self.positive = TrajectoryBuffer(cfg.buffer_capacity_states)
-        self.negative = TrajectoryBuffer(cfg.buffer_capacity_states)
+        capacity = capacity_for(
+            cfg.buffer_capacity_states, cfg.buffer_capacity_mib, tuple(self.obs_shape)
+        )
+        self.positive = TrajectoryBuffer(capacity)
+        self.negative = TrajectoryBuffer(capacity)
         self.S_I: list[ImportantState] = []
         self._si_emb = np.zeros((0, self.representation.dim), dtype=np.float32)
         self.env_steps = 0
