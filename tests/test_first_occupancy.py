@@ -246,6 +246,23 @@ def test_act_is_greedy_per_row_and_epsilon_uses_rng() -> None:
         ff.values(obs[:, :4])
 
 
+def test_act_skips_forbidden_actions_unless_all_are() -> None:
+    ff = FirstOccupancy((SIZE, SIZE, 3), 4, FFConfig(max_heads=3), seed=5)
+    obs = render(FREE)
+    heads = np.arange(len(FREE)) % 3
+    vals = ff.values(obs).numpy()[np.arange(len(FREE)), :, heads]  # [B, A]
+    forbid = np.zeros((len(FREE), 4), dtype=bool)
+    forbid[np.arange(len(FREE)), vals.argmax(axis=1)] = True  # the greedy action
+    forbid[0] = True  # every action of row 0
+    second = np.where(forbid, -np.inf, vals).argmax(axis=1)
+    got = ff.act(obs, heads, forbid=forbid)
+    np.testing.assert_array_equal(got[1:], second[1:])
+    assert got[0] == vals[0].argmax()
+    assert (got[1:] != vals[1:].argmax(axis=1)).all()
+    with pytest.raises(ValueError, match="forbid"):
+        ff.act(obs, heads, forbid=forbid[:, :3])
+
+
 def test_network_shape() -> None:
     net = FirstOccupancyNet((SIZE, SIZE, 3), n_actions=4, max_heads=6)
     out = net(torch.as_tensor(render(FREE[:7])))

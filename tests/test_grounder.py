@@ -16,7 +16,8 @@ from gymnasium import spaces
 from gymnasium.vector import VectorEnv, VectorWrapper
 
 from gstlo_cli.learn.config import LearnerConfig
-from gstlo_cli.learn.grounder import Grounder, Observer
+from gstlo_cli.learn.grounder import Grounder, Observer, _TaskRun, obs_keys
+from gstlo_cli.learn.rebuild import VT
 from gstlo_cli.tl import BatchMonitor, compile_fsm
 
 MOVES = np.array([[-1, 0], [1, 0], [0, -1], [0, 1]])
@@ -296,6 +297,35 @@ def test_buffers_are_bounded_by_memory_as_well_as_states(tmp_path):
 
     with pytest.raises(ConfigError, match="buffer_capacity_mib"):
         LearnerConfig.from_dict({"buffer_capacity_mib": 0.0})
+
+
+def test_guidance_avoids_the_states_that_complete_the_task():
+    """``ff.avoid_completing``: an action seen to step onto a state of a node joined to vT is
+    forbidden while guiding to another state, but not when that state is the target or was
+    passed on the path; the remembered landings survive a checkpoint."""
+    g = make_grounder()
+    fsm = g.rebuilt[0]
+    n_a, n_b = fsm.expand([0, 1], g.rng)
+    fsm.graph.add_edge(n_b, VT)  # state 1 completes the task
+    run = _TaskRun(3, g.obs_shape, 8, 2)
+    run.path[0, :1] = [0]  # guiding to state 0
+    run.path[1, :1] = [1]  # guiding to state 1 itself
+    run.path[2, :2] = [1, 0]  # state 1 passed, now guiding to 0
+    run.stage[2] = 1
+    obs = np.stack([np.full(g.obs_shape, v, dtype=np.uint8) for v in (0, 1, 2)])
+    keys = obs_keys(obs)
+    assert len(set(keys.tolist())) == 3
+    np.testing.assert_array_equal(obs_keys(obs.copy()), keys)  # by content, every time
+    g._landings = {(int(k), 2): 1 << 1 for k in keys} | {(int(keys[0]), 3): 1 << 0}
+    out = g._forbidden(0, run, np.arange(3), keys)
+    want = np.zeros((3, g.n_actions), dtype=bool)
+    want[0, 2] = True  # onto the completing state 1 while heading for 0; 3 lands on 0 (fine)
+    np.testing.assert_array_equal(out, want)
+    fsm.graph.remove_edge(n_b, VT)
+    assert not g._forbidden(0, run, np.arange(3), keys).any()  # nothing completes the task
+    h = make_grounder()
+    h.load_state_dict(g.state_dict())
+    assert h._landings == g._landings
 
 
 def test_borrowed_negatives_pass_the_path_in_order():

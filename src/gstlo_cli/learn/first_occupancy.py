@@ -85,6 +85,11 @@ class FFConfig:
     """Chance of a uniform random action while guiding to an important state (caller's use)."""
     indicator: Indicator = "next"
     """Whose reached-bit enters eq. 7: "current" (s_t, the paper's literal form) or "next"."""
+    avoid_completing: bool = True
+    """While guiding (caller's use), never take an action that the learner has seen step onto
+    an important state that completes the task (a node joined to ``vT``) and is neither the
+    current target nor passed on the path, unless every action has (``Grounder``; paper
+    silent). False: plain greedy on the head."""
     max_grad_norm: float | None = 10.0
     """Gradient-norm clipping of each step; None turns it off."""
 
@@ -197,8 +202,12 @@ class FirstOccupancy:
         epsilon: float = 0.0,
         rng: np.random.Generator | None = None,
         cached: bool = False,
+        forbid: np.ndarray | None = None,
     ) -> np.ndarray:
         """Greedy action of head ``heads[i]`` for row ``i`` (Appendix A), one forward pass.
+
+        ``forbid``: bool [B, n_actions], actions not to take greedily; a row whose actions are
+        all forbidden is unrestricted. The random actions of ``epsilon`` ignore it.
 
         With probability ``epsilon`` a row takes a uniform random action instead, drawn from
         ``rng`` (or from the learner's own seeded generator when ``rng`` is None). ``cached``:
@@ -225,6 +234,15 @@ class FirstOccupancy:
             vals = self.values(obs)  # [B, A, H]
         idx = torch.as_tensor(heads, dtype=torch.long, device=vals.device)
         per_head = vals[torch.arange(vals.shape[0], device=vals.device), :, idx]  # [B, A]
+        if forbid is not None:
+            mask = torch.as_tensor(np.asarray(forbid, dtype=bool), device=vals.device)
+            if tuple(mask.shape) != tuple(per_head.shape):
+                raise ValueError(
+                    f"FirstOccupancy.act: forbid must be bool {tuple(per_head.shape)}, "
+                    f"got {tuple(mask.shape)}"
+                )
+            mask = mask & ~mask.all(dim=1, keepdim=True)
+            per_head = per_head.masked_fill(mask, float("-inf"))
         actions = per_head.argmax(dim=1).cpu().numpy().astype(np.int64)
         if epsilon > 0.0:
             b = actions.shape[0]

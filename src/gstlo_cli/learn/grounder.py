@@ -77,6 +77,7 @@ Decisions where the paper is vague are documented on ``LearnerConfig`` fields an
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
@@ -103,7 +104,7 @@ from gstlo_cli.learn.importance import (
     select_candidates,
 )
 from gstlo_cli.learn.pre_fr import pre_fr
-from gstlo_cli.learn.rebuild import RebuiltFSM, prefix_shape
+from gstlo_cli.learn.rebuild import VT, RebuiltFSM, prefix_shape
 from gstlo_cli.learn.representation import Representation, unique_rows
 
 MetricsHook = Callable[[dict[str, Any]], None]
@@ -281,6 +282,9 @@ class Grounder:
         self._ff_finished = False
         self.restarts = 0
         """Times the trees were grown again (``restart_unmatched``)."""
+        self._landings: dict[tuple[int, int], int] = {}
+        """(observation key, action) -> bit set of the important states (indices into S_I) the
+        guided runs were seen to step onto by that action (``ff.avoid_completing``)."""
         self._losses: dict[str, float] = {}
         self._runs: list[_TaskRun] | None = None
         self._period = cfg.train_every * sum(int(e.num_envs) for e in envs)
@@ -474,10 +478,19 @@ class Grounder:
         guides = cfg.guidance in ("ff", "options")
         guided = self._guided(run) if guides else np.zeros(n, dtype=bool)
         actions = np.zeros(n, dtype=np.int64)
+        avoid = bool(guided.any() and self.S_I and cfg.guidance == "ff")
+        avoid = avoid and cfg.ff.avoid_completing
         if guided.any():
-            heads = run.path[np.flatnonzero(guided), run.stage[guided]]
+            gi = np.flatnonzero(guided)
+            heads = run.path[gi, run.stage[gi]]
+            keys = obs_keys(run.obs[gi]) if avoid else None
             actions[guided] = self.ff.act(
-                run.obs[guided], heads, epsilon=cfg.ff.epsilon_guide, rng=self.rng, cached=True
+                run.obs[guided],
+                heads,
+                epsilon=cfg.ff.epsilon_guide,
+                rng=self.rng,
+                cached=True,
+                **({"forbid": self._forbidden(k, run, gi, keys)} if avoid else {}),
             )
         explore = ~guided
         ppo = self.explorers[k] if self.explorers else None
@@ -501,6 +514,8 @@ class Grounder:
         run.ep_act[rows, run.t] = actions
         run.t += 1
         run.ep_obs[rows, run.t] = reached
+        if avoid:
+            self._record_landings(keys, actions[gi], reached[gi])
         self._advance_stages(run, reached, guided if guides else None)
         self._touch_known_children(k, run, reached)
         if ppo is not None:
@@ -529,6 +544,42 @@ class Grounder:
         self._since_metrics += n
         if ppo is not None and ppo.ready():
             self._losses.update(ppo.update())
+
+    def _forbidden(self, k: int, run: _TaskRun, rows: np.ndarray, keys: np.ndarray) -> np.ndarray:
+        """bool [len(rows), n_actions]: the actions seen to step onto a state that completes
+        task ``k`` (a node of its tree joined to ``vT``) and is neither the row's current target
+        nor passed on its path (``ff.avoid_completing``)."""
+        out = np.zeros((len(rows), self.n_actions), dtype=bool)
+        graph = self.rebuilt[k].graph
+        completing = 0
+        for u in graph.predecessors(VT):
+            if "state" in graph.nodes[u]:
+                completing |= 1 << int(graph.nodes[u]["state"])
+        if not completing or not self._landings:
+            return out
+        for r, (i, key) in enumerate(zip(rows, keys, strict=True)):
+            allowed = 0
+            for j in run.path[i, : run.stage[i] + 1]:
+                allowed |= 1 << int(j)
+            bad = completing & ~allowed
+            if bad:
+                for a in range(self.n_actions):
+                    out[r, a] = bool(self._landings.get((int(key), a), 0) & bad)
+        return out
+
+    def _record_landings(self, keys: np.ndarray, actions: np.ndarray, reached: np.ndarray) -> None:
+        """Remember which important states the guided rows stepped onto, by observation key and
+        action (at most ``MAX_LANDINGS`` pairs)."""
+        z = self.representation.embed_cached(reached)
+        hits = z @ self._si_emb.T >= self.config.similarity  # [R, |S_I|]
+        for r in np.flatnonzero(hits.any(axis=1)):
+            pair = (int(keys[r]), int(actions[r]))
+            if pair not in self._landings and len(self._landings) >= MAX_LANDINGS:
+                continue
+            bits = 0
+            for j in np.flatnonzero(hits[r]):
+                bits |= 1 << int(j)
+            self._landings[pair] = self._landings.get(pair, 0) | bits
 
     def _advance_stages(
         self, run: _TaskRun, reached: np.ndarray, guided: np.ndarray | None
@@ -961,6 +1012,9 @@ class Grounder:
             "ff": self.ff.state_dict(),
             "importance": [imp.state_dict() for imp in self.importance],
             "explorers": [p.state_dict(include_rollout=False) for p in self.explorers],
+            "landings": torch.tensor(
+                [[key, a, bits] for (key, a), bits in self._landings.items()], dtype=torch.int64
+            ).reshape(-1, 3),
             "positive": tensor_tree(self.positive.state_dict()),
             "negative": tensor_tree(self.negative.state_dict()),
             "torch_rng": torch.get_rng_state(),
@@ -1004,6 +1058,12 @@ class Grounder:
             imp.load_state_dict(s)
         for p, s in zip(self.explorers, state["explorers"], strict=True):
             p.load_state_dict(s)
+        landings = state.get("landings")
+        self._landings = (
+            {(int(key), int(a)): int(bits) for key, a, bits in landings.tolist()}
+            if landings is not None
+            else {}
+        )
         self.positive.load_state_dict(array_tree(state["positive"]))
         self.negative.load_state_dict(array_tree(state["negative"]))
         torch.set_rng_state(state["torch_rng"])
@@ -1013,6 +1073,23 @@ class Grounder:
 
 
 # -- helpers --------------------------------------------------------------------------------
+
+MAX_LANDINGS = 1_000_000
+"""Most (observation, action) pairs ``Grounder`` remembers for ``ff.avoid_completing``."""
+
+
+def obs_keys(obs: np.ndarray) -> np.ndarray:
+    """int64 [B]: an 8-byte BLAKE2b digest of each observation, the same in every process
+    (Python's ``hash`` of bytes is salted per process, and checkpoints keep these keys)."""
+    return np.array(
+        [
+            int.from_bytes(
+                hashlib.blake2b(o.tobytes(), digest_size=8).digest(), "little", signed=True
+            )
+            for o in np.asarray(obs)
+        ],
+        dtype=np.int64,
+    )
 
 
 def branching_by_depth(words: Any) -> dict[int, int]:
