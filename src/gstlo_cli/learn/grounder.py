@@ -59,6 +59,17 @@ Decisions where the paper is vague are documented on ``LearnerConfig`` fields an
   trajectories brought no new candidate while no next state could be chosen among them; a
   reopened node, when its first ``max_stale_trajectories`` conditioned trajectories held fewer
   than ``importance.min_positive`` successes that avoided its known children.
+- Guidance around completing states (``ff.avoid_completing``): the FF heads lead to their
+  state by the shortest way, which may cross a state that completes the task (a node joined to
+  ``vT``): ``d;(f|c&(g|b|a&e))`` ends at ``f`` on the way from ``c`` to ``g`` after ``d``. Such an
+  episode ends with success before it reaches the working node and teaches nothing about it
+  (in the 18 runs of the 9 x 9 protocol, 37 % of the episodes that missed their node below
+  ``v0`` ended so). The grounder remembers, by observation (an 8-byte BLAKE2b key) and action,
+  which important states its guided steps landed on, and while guiding it does not take an
+  action seen to land on a completing state that is neither the target nor passed on the path,
+  unless every action has. Only completing states are avoided: avoiding every known state
+  also blocked the cells around a target (a 9 x 9 run held three cells next to ``d`` in
+  ``S_I``, and 53 of 198 episodes then missed ``d`` itself).
 - Negatives at a node: once ``pi_exp`` finishes the task from the working node every time, no
   conditioned failure is left to contrast with (a 9 x 9 run held 2,898 conditioned successes
   and 1 failure at its node, which was then given up on); failures stored for other nodes that
