@@ -50,6 +50,7 @@ def main() -> None:
     args = parser.parse_args()
     extra, budget, target = SETTINGS[args.setting]
     extra = list(extra)
+    full = list(extra)
     for flag, value in (("--tasks", args.tasks), ("--seeds", args.seeds)):
         if value is not None:
             extra[extra.index(flag) + 1] = str(value)
@@ -80,7 +81,7 @@ def main() -> None:
     report = {
         "benchmark": "grounding",
         "setting": args.setting,
-        "protocol": "full" if args.tasks is None and args.seeds is None else "part of the grid",
+        "protocol": "full" if extra == full else "part of the grid",
         "command": " ".join(cmd[1:]),
         "wall_seconds": wall,
         "panels": panels,
