@@ -317,6 +317,7 @@ def test_guidance_avoids_the_states_that_complete_the_task():
     assert len(set(keys.tolist())) == 3
     np.testing.assert_array_equal(obs_keys(obs.copy()), keys)  # by content, every time
     g._landings = {(int(k), 2): 1 << 1 for k in keys} | {(int(keys[0]), 3): 1 << 0}
+    g._landings[(7, 1)] = 1 << 70 | 1 << 2  # a bit set larger than int64 survives the checkpoint
     out = g._forbidden(0, run, np.arange(3), keys)
     want = np.zeros((3, g.n_actions), dtype=bool)
     want[0, 2] = True  # onto the completing state 1 while heading for 0; 3 lands on 0 (fine)

@@ -1023,8 +1023,15 @@ class Grounder:
             "ff": self.ff.state_dict(),
             "importance": [imp.state_dict() for imp in self.importance],
             "explorers": [p.state_dict(include_rollout=False) for p in self.explorers],
+            # one row (key, action, S_I index) per landing: a bit set may outgrow int64
             "landings": torch.tensor(
-                [[key, a, bits] for (key, a), bits in self._landings.items()], dtype=torch.int64
+                [
+                    [key, a, j]
+                    for (key, a), bits in self._landings.items()
+                    for j in range(bits.bit_length())
+                    if bits >> j & 1
+                ],
+                dtype=torch.int64,
             ).reshape(-1, 3),
             "positive": tensor_tree(self.positive.state_dict()),
             "negative": tensor_tree(self.negative.state_dict()),
@@ -1069,12 +1076,10 @@ class Grounder:
             imp.load_state_dict(s)
         for p, s in zip(self.explorers, state["explorers"], strict=True):
             p.load_state_dict(s)
-        landings = state.get("landings")
-        self._landings = (
-            {(int(key), int(a)): int(bits) for key, a, bits in landings.tolist()}
-            if landings is not None
-            else {}
-        )
+        self._landings = {}
+        for key, a, j in state["landings"].tolist() if "landings" in state else []:
+            pair = (int(key), int(a))
+            self._landings[pair] = self._landings.get(pair, 0) | 1 << int(j)
         self.positive.load_state_dict(array_tree(state["positive"]))
         self.negative.load_state_dict(array_tree(state["negative"]))
         torch.set_rng_state(state["torch_rng"])
