@@ -525,9 +525,11 @@ class Grounder:
         run.ep_act[rows, run.t] = actions
         run.t += 1
         run.ep_obs[rows, run.t] = reached
+        row_keys = None
         if avoid:
-            self._record_landings(keys, actions[gi], reached[gi])
-        self._advance_stages(run, reached, guided if guides else None)
+            row_keys = np.zeros(n, dtype=np.int64)
+            row_keys[gi] = keys
+        self._advance_stages(run, reached, guided if guides else None, row_keys)
         self._touch_known_children(k, run, reached)
         if ppo is not None:
             # At a reopened node only the successes that avoided its known children count.
@@ -578,10 +580,10 @@ class Grounder:
                     out[r, a] = bool(self._landings.get((int(key), a), 0) & bad)
         return out
 
-    def _record_landings(self, keys: np.ndarray, actions: np.ndarray, reached: np.ndarray) -> None:
-        """Remember which important states the guided rows stepped onto, by observation key and
-        action (at most ``MAX_LANDINGS`` pairs)."""
-        z = self.representation.embed_cached(reached)
+    def _record_landings(self, keys: np.ndarray, actions: np.ndarray, z: np.ndarray) -> None:
+        """Remember which important states the guided rows stepped onto (``z``: the embeddings
+        of the states they reached), by observation key and action (at most ``MAX_LANDINGS``
+        pairs)."""
         hits = z @ self._si_emb.T >= self.config.similarity  # [R, |S_I|]
         for r in np.flatnonzero(hits.any(axis=1)):
             pair = (int(keys[r]), int(actions[r]))
@@ -593,15 +595,25 @@ class Grounder:
             self._landings[pair] = self._landings.get(pair, 0) | bits
 
     def _advance_stages(
-        self, run: _TaskRun, reached: np.ndarray, guided: np.ndarray | None
+        self,
+        run: _TaskRun,
+        reached: np.ndarray,
+        guided: np.ndarray | None,
+        keys: np.ndarray | None = None,
     ) -> None:
-        """Detect arrival at the current stage's important state (cosine similarity >= kappa)."""
+        """Detect arrival at the current stage's important state (cosine similarity >= kappa).
+
+        ``keys``: the observation keys of the rows before this step (``obs_keys``); given, the
+        guided rows' landings are remembered from the same embeddings (``ff.avoid_completing``).
+        """
         cfg = self.config
         active = (run.stage < run.path_len) & ~run.failed
         if not active.any() or not len(self.S_I):
             return
         idx = np.flatnonzero(active)
         z = self.representation.embed_cached(reached[idx])
+        if keys is not None:
+            self._record_landings(keys[idx], run.ep_act[idx, run.t[idx] - 1], z)
         target = self._si_emb[run.path[idx, run.stage[idx]]]
         hit = np.einsum("nd,nd->n", z, target) >= cfg.similarity
         arrived = idx[hit]
