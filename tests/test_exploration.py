@@ -245,6 +245,33 @@ def test_ppo_raises_success_on_a_sparse_corridor() -> None:
     assert after.mean() > before.mean() + 0.3, (before.mean(), after.mean())
 
 
+def _action_probs(ppo: RecurrentPPO) -> np.ndarray:
+    """pi_exp's action distribution at the first step of an episode, in every corridor cell."""
+    obs = np.zeros((N_CELLS, *OBS_SHAPE), dtype=np.uint8)
+    obs[:, :, -1, 1] = 200
+    obs[np.arange(N_CELLS), 1, np.arange(N_CELLS), 0] = 255
+    start = torch.ones(N_CELLS, dtype=torch.bool)
+    with torch.no_grad():
+        logits, _, _ = ppo.policy.step(torch.as_tensor(obs), ppo.initial_state(N_CELLS), start)
+    return torch.softmax(logits, dim=-1).numpy()
+
+
+def test_normalised_advantages_move_the_policy_without_any_success() -> None:
+    """Rollouts without a single success (3 steps cannot reach the end of the corridor) carry
+    advantages that are only the critic's noise. With ``norm_adv = False`` the policy stays
+    near uniform; normalising them (the default) turns the noise into full-size policy steps,
+    and the same 49 updates move the policy ten times as far (module docstring)."""
+    moved = {}
+    for norm in (False, True):
+        ppo = RecurrentPPO(OBS_SHAPE, 3, PPOConfig(**{**TINY, "norm_adv": norm}), seed=0)
+        before = _action_probs(ppo)
+        res = collect(ppo, Corridor(8, limit=3), 400, guided=0, rng=np.random.default_rng(0))
+        assert res.size > 0 and res.sum() == 0 and ppo.n_updates >= 40
+        moved[norm] = 0.5 * np.abs(_action_probs(ppo) - before).sum(axis=1).max()
+    assert moved[False] < 0.005, moved
+    assert moved[True] > 5 * moved[False], moved
+
+
 def test_bad_input_is_named() -> None:
     ppo = RecurrentPPO(OBS_SHAPE, 3, PPOConfig(**TINY), seed=0)
     obs = Corridor(2).obs()
