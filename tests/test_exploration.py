@@ -259,8 +259,9 @@ def _action_probs(ppo: RecurrentPPO) -> np.ndarray:
 def test_normalised_advantages_move_the_policy_without_any_success() -> None:
     """Rollouts without a single success (3 steps cannot reach the end of the corridor) carry
     advantages that are only the critic's noise. With ``norm_adv = False`` the policy stays
-    near uniform; normalising them (the default) turns the noise into full-size policy steps,
-    and the same 49 updates move the policy ten times as far (module docstring)."""
+    where it was; normalising them (the default) turns the noise into full-size policy steps,
+    and the same 49 updates move it more than five times as far (about 12 times with this
+    seed; module docstring)."""
     moved = {}
     for norm in (False, True):
         ppo = RecurrentPPO(OBS_SHAPE, 3, PPOConfig(**{**TINY, "norm_adv": norm}), seed=0)

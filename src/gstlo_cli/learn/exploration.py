@@ -28,19 +28,19 @@ Decisions where the paper is vague:
 - **The last stored vector step** only supplies the bootstrap value of the step before it: it is
   kept, untrained, as the first step of the next rollout, so no extra forward pass is needed.
 - **Gradient clipping** is 1.0 (Table I's "gradient clipping"); the clip range (0.2), epochs
-  (4), advantage normalisation and value clipping, which Table I omits, follow CleanRL.
+  (4) and value clipping, which Table I omits, follow CleanRL.
 - **Advantage normalisation** (``norm_adv``, on by default, as in CleanRL). The reward is the
   success bit alone and most rollouts hold no success; their advantages are then the critic's
   noise, and normalising them per minibatch makes full-size policy steps of it. In the 9 x 9
-  runs of ``d&(b;c&f;a)&(e|g)`` the entropy fell from 1.39 to 0.65-0.9 without successes to
-  learn from, and on Room 11 x 11 ``(c|a|d)&(b;e)`` (300 k steps) ``pi_exp`` had 11 successes
-  against 35 for uniform random actions. ``norm_adv = False`` keeps the policy near uniform
-  until successes come (43 there; over 2 M steps at least 3,470 of 11,791 episodes succeeded,
-  against 27 of 9,607), but then learns from raw advantages of about R_F = 10, fast: a 9 x 9
-  run went from 1 % to 76 % success in 80 k steps (entropy 0.34 later). Grounding accuracy
-  did not rise: Room, 6 tasks x seed 0, 0.27 both ways; Letter 9 x 9, 6 tasks x seed 0, 0.71
-  both ways (per task up to 0.43 apart, either way); the quick setting fell from 1.00 to 0.92.
-  So normalisation stays on by default (README, benchmarks).
+  runs of ``d&(b;c&f;a)&(e|g)`` the entropy fell from 1.39 to 0.65-0.9 while 0 to 3 % of the
+  episodes succeeded, and on Room 11 x 11 ``(c|a|d)&(b;e)`` (300 k steps) ``pi_exp`` had 11
+  successes against 35 for uniform random actions. ``norm_adv = False`` keeps the policy near
+  uniform until successes come (43 there; over 2 M steps at least 3,470 of 11,791 episodes
+  succeeded, against 27 of 9,607), but then learns from raw advantages of about R_F = 10, fast:
+  a 9 x 9 run went from 1 % to 76 % success in 80 k steps (entropy 0.34 later). Grounding
+  accuracy did not rise: Room, 6 tasks x seed 0, 0.27 both ways; Letter 9 x 9, 6 tasks x seed 0,
+  0.71 both ways (per task up to 0.43 apart, either way); the quick setting fell from 1.00 to
+  0.92. So normalisation stays on by default (README, benchmarks).
 
 Speed (the same computation, made cheaper; ``bench/bench_learner.py`` measures it): ``update``
 runs the CNN and the GRU's input projection once per distinct observation of a minibatch, and
