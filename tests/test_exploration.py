@@ -247,9 +247,9 @@ def test_ppo_raises_success_on_a_sparse_corridor() -> None:
 
 def _action_probs(ppo: RecurrentPPO) -> np.ndarray:
     """pi_exp's action distribution at the first step of an episode, in every corridor cell."""
-    obs = np.zeros((N_CELLS, *OBS_SHAPE), dtype=np.uint8)
-    obs[:, :, -1, 1] = 200
-    obs[np.arange(N_CELLS), 1, np.arange(N_CELLS), 0] = 255
+    cells = Corridor(N_CELLS)
+    cells.pos = np.arange(N_CELLS)
+    obs = cells.obs()
     start = torch.ones(N_CELLS, dtype=torch.bool)
     with torch.no_grad():
         logits, _, _ = ppo.policy.step(torch.as_tensor(obs), ppo.initial_state(N_CELLS), start)

@@ -607,7 +607,7 @@ class Grounder:
         guided rows' landings are remembered from the same embeddings (``ff.avoid_completing``).
         """
         cfg = self.config
-        active = (run.stage < run.path_len) & ~run.failed
+        active = self._guided(run)  # the rows whose keys _step_task took
         if not active.any() or not len(self.S_I):
             return
         idx = np.flatnonzero(active)
