@@ -12,9 +12,31 @@ pixel noise of standard deviation ``augment_noise`` (instance discrimination: ev
 observation of the batch is a negative, which is what a similarity threshold needs: distinct
 states far apart, noisy copies of one state together); or ``"temporal"``: the observation and its
 successor in the trajectory (CPC-style; makes neighbouring cells similar, which blurs the
-threshold, kept for comparison). Identical observations drawn twice into one batch are masked
-out of each other's negatives. ``kind = "pixels"`` replaces the network by the normalised,
-centred raw pixels (an ablation: no learned representation).
+threshold, kept for comparison); or ``"static_swap"``: two noisy views of the observation in
+which the pixels that the step does *not* change are taken from another observation of the
+batch (below). Identical observations drawn twice into one batch are masked out of each other's
+negatives.
+
+``"static_swap"`` (2026-12-16): where the view is the whole map (Room, MiniHack), the same cell
+with a key picked up or a lock opened is another image, a few pixels away, and instance
+discrimination put such copies about as far apart as two neighbouring cells (cosine -0.15 to
+0.86, mean 0.60, on the 264 (cell, keys) states of an 11 x 11 Room after 400 steps on 300
+random walks; neighbouring cells -0.46 to 0.92, mean 0.18): ``S_I`` then held the same letter
+up to four times. What tells the agent's cell from the rest of the map needs no label: it is
+what the step changes. Each anchor ``s_t`` comes with its successor ``s_{t+1}``; a pixel is
+*moving* when some channel differs by more than ``static_tolerance`` between them (the agent's
+old and new cell), and *static* otherwise. Each view takes every pixel that is static in both
+the anchor and a donor (a random permutation of the batch) from the donor, with probability
+``swap_fraction``, and keeps the moving ones. Rows whose step changed nothing (a bump into a
+wall) are left as they are. The network so learns to ignore what the step leaves alone (keys,
+locks, eaten objects elsewhere) and to keep what it moves. On the same Room data
+(``swap_fraction = 1``): copies 0.61 to 0.98, mean 0.91 (74 % of the pairs >= 0.9), neighbours
+-0.42 to 0.69. In an egocentric view (Letter World) every step shifts the image, so the pixels
+static in a step are the uniform floor, which a donor's static pixels almost always match:
+there the views are nearly plain noisy copies.
+
+``kind = "pixels"`` replaces the network by the normalised, centred raw pixels (an ablation: no
+learned representation).
 
 Speed only: ``embed_cached`` keeps the embedding of every observation seen since the last
 ``update`` (``ObsCache``, keyed by the observation's bytes); the learner's per-step uses go
@@ -32,7 +54,7 @@ from torch import nn
 
 from gstlo_cli.learn.networks import Arch, ImageEncoder, adam
 
-PositivePairs = Literal["augment", "temporal"]
+PositivePairs = Literal["augment", "temporal", "static_swap"]
 RepresentationKind = Literal["infonce", "pixels"]
 
 
@@ -49,7 +71,14 @@ class RepresentationConfig:
     arch: Arch = "auto"
     """CNN family of Appendix E ("auto" picks by observation size)."""
     positive_pairs: PositivePairs = "augment"
-    """How InfoNCE positives are made: "augment" (noisy views) or "temporal" (successor)."""
+    """How InfoNCE positives are made: "augment" (noisy views), "temporal" (successor) or
+    "static_swap" (noisy views whose pixels left unchanged by the step come from another
+    observation of the batch; module docstring)."""
+    swap_fraction: float = 1.0
+    """"static_swap": probability that a pixel static in anchor and donor comes from the donor."""
+    static_tolerance: int = 16
+    """"static_swap": a pixel is moving when a channel changes by more than this (0-255 units),
+    so observation noise does not make every pixel move."""
     augment_noise: float = 0.03
     """Std of the Gaussian pixel noise of each view, in units of the [0, 1] pixel range."""
     temperature: float = 0.1
@@ -238,9 +267,30 @@ class Representation:
         noise = torch.randn(x.shape, generator=self._gen) * self.config.augment_noise
         return (x + noise.to(x.device)).clamp(0.0, 1.0)
 
+    def _static_swap_views(
+        self, anchors: np.ndarray, successors: np.ndarray
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Two views of each anchor for ``positive_pairs = "static_swap"`` (module docstring)."""
+        cfg = self.config
+        a = torch.as_tensor(anchors, device=self.device)
+        diff = (a.int() - torch.as_tensor(successors, device=self.device).int()).abs()
+        moving = (diff > cfg.static_tolerance).any(dim=-1)  # [B, H, W]
+        static = ~moving & moving.flatten(1).any(dim=1)[:, None, None]
+        views = []
+        for _ in range(2):
+            donor = torch.randperm(len(a), generator=self._gen).to(self.device)
+            take = static & static[donor]
+            if cfg.swap_fraction < 1.0:
+                draw = torch.rand(take.shape, generator=self._gen).to(self.device)
+                take &= draw < cfg.swap_fraction
+            mixed = torch.where(take[..., None], a[donor], a)
+            views.append(self._augment(mixed.float() / 255.0))
+        return views[0], views[1]
+
     def update(self, anchors: np.ndarray, positives: np.ndarray | None = None) -> dict[str, float]:
         """One InfoNCE step. ``anchors``: uint8 [B, H, W, C]; ``positives``: their temporal
-        successors (required when ``positive_pairs == "temporal"``, ignored otherwise)."""
+        successors (required when ``positive_pairs`` is "temporal" or "static_swap", ignored
+        with "augment")."""
         if self.net is None:
             return {}
         self._cache.clear()
@@ -248,14 +298,21 @@ class Representation:
         a = torch.as_tensor(anchors, device=self.device).float() / 255.0
         if cfg.positive_pairs == "augment":
             v1, v2 = self._augment(a), self._augment(a)
-        elif cfg.positive_pairs == "temporal":
+        elif cfg.positive_pairs in ("temporal", "static_swap"):
             if positives is None:
-                raise ValueError("Representation.update: temporal positives need `positives`")
-            v1 = a
-            v2 = torch.as_tensor(positives, device=self.device).float() / 255.0
+                raise ValueError(
+                    f"Representation.update: {cfg.positive_pairs} positives need `positives` "
+                    "(the anchors' successors)"
+                )
+            if cfg.positive_pairs == "temporal":
+                v1 = a
+                v2 = torch.as_tensor(positives, device=self.device).float() / 255.0
+            else:
+                v1, v2 = self._static_swap_views(anchors, positives)
         else:
             raise ValueError(
-                "RepresentationConfig.positive_pairs must be 'augment' or 'temporal', "
+                "RepresentationConfig.positive_pairs must be 'augment', 'temporal' or "
+                "'static_swap', "
                 f"got {cfg.positive_pairs!r}"
             )
         # Both views in one forward pass (the network has no batch statistics: same values).
