@@ -118,3 +118,48 @@ def test_static_swap_puts_room_copies_of_a_cell_together_and_keeps_neighbours_ap
     assert copies_swap > copies_plain + 0.15, result
     assert copies_swap > 0.7, result
     assert neighbours_swap < 0.9, result
+
+
+def test_static_swap_is_plain_augment_on_an_egocentric_view():
+    """In Letter World every step shifts the whole view, so the pixels a step leaves alone are
+    uniform floor, and a swap changes nothing: the same updates give the same network."""
+    import torch
+
+    from gstlo_cli.envs.letter import LetterEnv
+
+    env = LetterEnv(size=7, letters=3, layout_seed=0)
+    rng = np.random.default_rng(0)
+    o, _ = env.reset(seed=0)
+    frames = [o]
+    for _ in range(400):
+        o, *_ = env.step(int(rng.integers(4)))
+        frames.append(o)
+    frames = np.stack(frames)
+    batches = [rng.integers(len(frames) - 1, size=64) for _ in range(5)]
+    nets = []
+    for pairs in ("augment", "static_swap"):
+        rep = Representation(
+            env.observation_space.shape, RepresentationConfig(positive_pairs=pairs), seed=3
+        )
+        losses = [rep.update(frames[i], frames[i + 1])["repr_loss"] for i in batches]
+        nets.append((losses, rep.net.state_dict()))
+    assert nets[0][0] == nets[1][0]
+    for key, value in nets[0][1].items():
+        assert torch.equal(value, nets[1][1][key]), key
+
+
+def test_static_swap_donors_survive_a_checkpoint():
+    anchors, successors = _anchors()
+    config = RepresentationConfig(positive_pairs="static_swap", augment_noise=0.0)
+    rep = Representation((5, 5, 3), config, seed=0)
+    rep.update(anchors, successors)
+    state = rep.state_dict()
+    again = Representation((5, 5, 3), config, seed=7)
+    again.load_state_dict(state)
+    for _ in range(3):
+        for x, y in zip(
+            rep._static_swap_views(anchors, successors),
+            again._static_swap_views(anchors, successors),
+            strict=True,
+        ):
+            assert np.array_equal(x.numpy(), y.numpy())

@@ -210,6 +210,10 @@ class Representation:
         self.dim = resolve_dim(config, self.obs_shape)
         self.device = torch.device(device)
         self._gen = torch.Generator().manual_seed(int(seed))
+        # The donors of "static_swap" come from a generator of their own, so that the noise of
+        # the views is drawn exactly as with "augment" (where a swap changes nothing, as in
+        # Letter World, the two settings give the same run).
+        self._swap_gen = torch.Generator().manual_seed(int(seed) + 1)
         self.n_updates = 0
         self._cache = ObsCache()
         if config.kind == "pixels":
@@ -278,10 +282,10 @@ class Representation:
         static = ~moving & moving.flatten(1).any(dim=1)[:, None, None]
         views = []
         for _ in range(2):
-            donor = torch.randperm(len(a), generator=self._gen).to(self.device)
+            donor = torch.randperm(len(a), generator=self._swap_gen).to(self.device)
             take = static & static[donor]
             if cfg.swap_fraction < 1.0:
-                draw = torch.rand(take.shape, generator=self._gen).to(self.device)
+                draw = torch.rand(take.shape, generator=self._swap_gen).to(self.device)
                 take &= draw < cfg.swap_fraction
             mixed = torch.where(take[..., None], a[donor], a)
             views.append(self._augment(mixed.float() / 255.0))
@@ -338,7 +342,11 @@ class Representation:
         return {"repr_loss": float(loss.detach()), "repr_acc": float(acc)}
 
     def state_dict(self) -> dict:
-        out: dict = {"n_updates": self.n_updates, "generator": self._gen.get_state()}
+        out: dict = {
+            "n_updates": self.n_updates,
+            "generator": self._gen.get_state(),
+            "swap_generator": self._swap_gen.get_state(),
+        }
         if self.net is not None:
             out["net"] = self.net.state_dict()
             out["optimizer"] = self.optimizer.state_dict()
@@ -348,6 +356,8 @@ class Representation:
         self._cache.clear()
         self.n_updates = int(state["n_updates"])
         self._gen.set_state(state["generator"])
+        if "swap_generator" in state:  # checkpoints written before "static_swap" lack it
+            self._swap_gen.set_state(state["swap_generator"])
         if self.net is not None:
             self.net.load_state_dict(state["net"])
             self.optimizer.load_state_dict(state["optimizer"])
