@@ -163,3 +163,18 @@ def test_static_swap_donors_survive_a_checkpoint():
             strict=True,
         ):
             assert np.array_equal(x.numpy(), y.numpy())
+
+
+def test_static_copies_are_anchors_that_differ_only_where_no_step_moves_anything():
+    background = np.full((4, 5, 5, 3), 10, np.uint8)
+    anchors, successors = background.copy(), background.copy()
+    for i, (cell, nxt) in enumerate((((2, 0), (2, 1)), ((2, 0), (3, 0)), ((2, 1), (2, 2)))):
+        anchors[i][cell] = 255
+        successors[i][nxt] = 255
+    anchors[0, 0, 4] = successors[0, 0, 4] = 200  # a key that row 1 has picked up
+    anchors[3, 4, 4] = successors[3, 4, 4] = 255  # a step that changed nothing
+    rep = Representation((5, 5, 3), RepresentationConfig(positive_pairs="static_swap"), seed=0)
+    copies = rep.static_copies(anchors, successors).numpy()
+    expected = np.eye(4, dtype=bool)
+    expected[0, 1] = expected[1, 0] = True  # same cell, other key: copies
+    assert (copies == expected).all(), copies  # row 2 stands one cell away: not a copy

@@ -29,7 +29,13 @@ old and new cell), and *static* otherwise. Each view takes every pixel that is s
 the anchor and a donor (a random permutation of the batch) from the donor, with probability
 ``swap_fraction``, and keeps the moving ones. Rows whose step changed nothing (a bump into a
 wall) are left as they are. The network so learns to ignore what the step leaves alone (keys,
-locks, eaten objects elsewhere) and to keep what it moves. On the same Room data
+locks, eaten objects elsewhere) and to keep what it moves. The views alone are not enough: two
+copies drawn into one batch were still each other's negatives, and in the 2 M-step Room run of
+``a|e;c|d|b`` ``S_I`` held ``a``, ``b`` and ``c`` twice and ``d`` three times (cosine 0.76 to
+0.87 between copies, where 0.9 makes one state; 0.30 to 0.49 between ``a`` and ``c`` on
+neighbouring cells). So, unless ``static_copies_negative``, anchors that agree on every pixel
+that either one's step changes (``Representation.static_copies``) are masked out of each
+other's negatives, as identical anchors are. On the same Room data
 (``swap_fraction = 1``): copies 0.61 to 0.98, mean 0.91 (74 % of the pairs >= 0.9), neighbours
 -0.42 to 0.69. In an egocentric view (Letter World) every step shifts the image, so the pixels
 static in a step are the uniform floor, which a donor's static pixels almost always match:
@@ -76,6 +82,10 @@ class RepresentationConfig:
     observation of the batch; module docstring)."""
     swap_fraction: float = 1.0
     """"static_swap": probability that a pixel static in anchor and donor comes from the donor."""
+    static_copies_negative: bool = False
+    """"static_swap": whether anchors that differ only in pixels neither one's step changes
+    (``Representation.static_copies``) are InfoNCE negatives of each other; False masks them
+    out, as identical anchors are (module docstring)."""
     static_tolerance: int = 16
     """"static_swap": a pixel is moving when a channel changes by more than this (0-255 units),
     so observation noise does not make every pixel move."""
@@ -271,15 +281,21 @@ class Representation:
         noise = torch.randn(x.shape, generator=self._gen) * self.config.augment_noise
         return (x + noise.to(x.device)).clamp(0.0, 1.0)
 
+    def _static(self, anchors: np.ndarray, successors: np.ndarray) -> torch.Tensor:
+        """bool [B, H, W]: the pixels each anchor's step leaves alone ("static_swap"); none in a
+        row whose step changed nothing."""
+        a = torch.as_tensor(anchors, device=self.device).int()
+        diff = (a - torch.as_tensor(successors, device=self.device).int()).abs()
+        moving = (diff > self.config.static_tolerance).any(dim=-1)
+        return ~moving & moving.flatten(1).any(dim=1)[:, None, None]
+
     def _static_swap_views(
         self, anchors: np.ndarray, successors: np.ndarray
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Two views of each anchor for ``positive_pairs = "static_swap"`` (module docstring)."""
         cfg = self.config
         a = torch.as_tensor(anchors, device=self.device)
-        diff = (a.int() - torch.as_tensor(successors, device=self.device).int()).abs()
-        moving = (diff > cfg.static_tolerance).any(dim=-1)  # [B, H, W]
-        static = ~moving & moving.flatten(1).any(dim=1)[:, None, None]
+        static = self._static(anchors, successors)
         views = []
         for _ in range(2):
             donor = torch.randperm(len(a), generator=self._swap_gen).to(self.device)
@@ -290,6 +306,19 @@ class Representation:
             mixed = torch.where(take[..., None], a[donor], a)
             views.append(self._augment(mixed.float() / 255.0))
         return views[0], views[1]
+
+    def static_copies(self, anchors: np.ndarray, successors: np.ndarray) -> torch.Tensor:
+        """bool [B, B]: anchors ``i, j`` that agree (within ``static_tolerance``) on every pixel
+        that the step of ``i`` or of ``j`` changes, so that they differ only where neither
+        step moves anything: "static_swap" views cannot tell them apart (module docstring)."""
+        a = torch.as_tensor(anchors, device=self.device).int().flatten(1, 2)  # [B, P, C]
+        guard = ~self._static(anchors, successors).flatten(1)  # [B, P]
+        agree = torch.empty((len(a), len(a)), dtype=torch.bool, device=self.device)
+        for i in range(len(a)):
+            g = guard[i]
+            close = (a[:, g] - a[i, g]).abs() <= self.config.static_tolerance  # [B, |g|, C]
+            agree[i] = close.flatten(1).all(dim=1)
+        return agree & agree.T
 
     def update(self, anchors: np.ndarray, positives: np.ndarray | None = None) -> dict[str, float]:
         """One InfoNCE step. ``anchors``: uint8 [B, H, W, C]; ``positives``: their temporal
@@ -326,6 +355,8 @@ class Representation:
         first, inverse = unique_rows(np.asarray(anchors))
         inv = torch.as_tensor(inverse, device=self.device)
         same = inv[:, None] == inv[None, :]
+        if cfg.positive_pairs == "static_swap" and not cfg.static_copies_negative:
+            same |= self.static_copies(anchors, positives)
         eye = torch.eye(len(inv), dtype=torch.bool, device=self.device)
         logits = logits.masked_fill(same & ~eye, float("-inf"))
         labels = torch.arange(len(inv), device=self.device)
