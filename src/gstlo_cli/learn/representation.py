@@ -312,12 +312,16 @@ class Representation:
         that the step of ``i`` or of ``j`` changes, so that they differ only where neither
         step moves anything: "static_swap" views cannot tell them apart (module docstring)."""
         a = torch.as_tensor(anchors, device=self.device).int().flatten(1, 2)  # [B, P, C]
-        guard = ~self._static(anchors, successors).flatten(1)  # [B, P]
-        agree = torch.empty((len(a), len(a)), dtype=torch.bool, device=self.device)
-        for i in range(len(a)):
+        static = self._static(anchors, successors).flatten(1)  # [B, P]
+        guard = ~static
+        # A row whose step changed nothing has no static pixel: only an identical image agrees
+        # with it everywhere, and identical anchors are masked already.
+        agree = torch.zeros((len(a), len(a)), dtype=torch.bool, device=self.device)
+        for i in torch.nonzero(static.any(dim=1)).flatten().tolist():
             g = guard[i]
             close = (a[:, g] - a[i, g]).abs() <= self.config.static_tolerance  # [B, |g|, C]
             agree[i] = close.flatten(1).all(dim=1)
+        agree.fill_diagonal_(True)
         return agree & agree.T
 
     def update(self, anchors: np.ndarray, positives: np.ndarray | None = None) -> dict[str, float]:
