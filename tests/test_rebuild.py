@@ -148,3 +148,17 @@ def test_complete_trees_and_dead_ends_are_not_reopened():
     r3.expand([0], rng)
     r3.close_dead_end(rng)
     assert r3.incomplete_nodes(shape) == []
+
+
+def test_siblings_carry_distinct_important_states():
+    rng = np.random.default_rng(0)
+    r = RebuiltFSM(3)
+    # Two candidates committed to one S_I entry (1) must not make two children of v0.
+    assert r.new_child_states("v0", [0, 1, 2, 1]) == [0, 1, 2]
+    with pytest.raises(ValueError, match="two children with one important state"):
+        r.expand([0, 1, 2, 1], rng)
+    assert r.working_node == "v0" and r.children("v0") == []
+    r.expand([0, 1, 2], rng)
+    assert sorted(r.graph.nodes[c]["state"] for c in r.children("v0")) == [0, 1, 2]
+    # A reopened node keeps its children: only states it has no child for are new.
+    assert r.new_child_states("v0", [2, 3, 0, 3]) == [3]

@@ -802,7 +802,7 @@ class Grounder:
                     known=len(known or []),
                 )
                 children = [self._commit(k, pending[cand[j]]) for j in decision.next]
-                children = [c for c in children if c is not None]
+                children = fsm.new_child_states(node, [c for c in children if c is not None])
                 if children:
                     fsm.discovered[node] = list(children)
                     names = fsm.expand(children, self.rng)

@@ -94,6 +94,19 @@ class RebuiltFSM:
     def children(self, node: str) -> list[str]:
         return [c for c in self.graph.successors(node) if c != VT]
 
+    def new_child_states(self, node: str, states: list[int]) -> list[int]:
+        """``states`` without repeats and without those ``node`` has a child for already, in
+        order: two candidates that ``f_theta`` told apart when they were found can both be
+        matched to one ``S_I`` entry when they are committed, and a reopened node keeps its
+        children."""
+        seen = {int(self.graph.nodes[c]["state"]) for c in self.children(node)}
+        out = []
+        for s in states:
+            if int(s) not in seen:
+                seen.add(int(s))
+                out.append(int(s))
+        return out
+
     def incomplete_nodes(self, shape: dict[int, list[tuple[int, bool]]]) -> list[str]:
         """Nodes (not ``vT``, not dead ends, not reopened before) that must miss children.
 
@@ -164,8 +177,16 @@ class RebuiltFSM:
     def expand(self, next_states: list[int], rng: np.random.Generator) -> list[str]:
         """The working node is fully discovered: add its children, pick a new working node.
 
-        Returns the names of the new nodes (Algorithm 1, lines 32-34).
+        Returns the names of the new nodes (Algorithm 1, lines 32-34). Siblings carry distinct
+        important states (``new_child_states``): a repeat is a ``ValueError``.
         """
+        if self.working_node is not None:
+            fresh = self.new_child_states(self.working_node, next_states)
+            if len(fresh) != len(next_states):
+                raise ValueError(
+                    f"RebuiltFSM.expand: {self.working_node} would get two children with one "
+                    f"important state ({list(next_states)})"
+                )
         node = self._take_working()
         new = []
         for s in next_states:
