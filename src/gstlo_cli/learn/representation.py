@@ -284,18 +284,20 @@ class Representation:
     def _static(self, anchors: np.ndarray, successors: np.ndarray) -> torch.Tensor:
         """bool [B, H, W]: the pixels each anchor's step leaves alone ("static_swap"); none in a
         row whose step changed nothing."""
-        a = torch.as_tensor(anchors, device=self.device).int()
-        diff = (a - torch.as_tensor(successors, device=self.device).int()).abs()
+        a = torch.as_tensor(anchors, device=self.device).short()
+        diff = (a - torch.as_tensor(successors, device=self.device).short()).abs()
         moving = (diff > self.config.static_tolerance).any(dim=-1)
         return ~moving & moving.flatten(1).any(dim=1)[:, None, None]
 
     def _static_swap_views(
-        self, anchors: np.ndarray, successors: np.ndarray
+        self, anchors: np.ndarray, successors: np.ndarray, static: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Two views of each anchor for ``positive_pairs = "static_swap"`` (module docstring)."""
+        """Two views of each anchor for ``positive_pairs = "static_swap"`` (module docstring);
+        ``static``: ``_static(anchors, successors)`` when the caller has it."""
         cfg = self.config
         a = torch.as_tensor(anchors, device=self.device)
-        static = self._static(anchors, successors)
+        if static is None:
+            static = self._static(anchors, successors)
         views = []
         for _ in range(2):
             donor = torch.randperm(len(a), generator=self._swap_gen).to(self.device)
@@ -307,12 +309,16 @@ class Representation:
             views.append(self._augment(mixed.float() / 255.0))
         return views[0], views[1]
 
-    def static_copies(self, anchors: np.ndarray, successors: np.ndarray) -> torch.Tensor:
+    def static_copies(
+        self, anchors: np.ndarray, successors: np.ndarray, static: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """bool [B, B]: anchors ``i, j`` that agree (within ``static_tolerance``) on every pixel
         that the step of ``i`` or of ``j`` changes, so that they differ only where neither
         step moves anything: "static_swap" views cannot tell them apart (module docstring)."""
-        a = torch.as_tensor(anchors, device=self.device).int().flatten(1, 2)  # [B, P, C]
-        static = self._static(anchors, successors).flatten(1)  # [B, P]
+        a = torch.as_tensor(anchors, device=self.device).short().flatten(1, 2)  # [B, P, C]
+        if static is None:
+            static = self._static(anchors, successors)
+        static = static.flatten(1)  # [B, P]
         guard = ~static
         # A row whose step changed nothing has no static pixel: only an identical image agrees
         # with it everywhere, and identical anchors are masked already.
@@ -345,7 +351,8 @@ class Representation:
                 v1 = a
                 v2 = torch.as_tensor(positives, device=self.device).float() / 255.0
             else:
-                v1, v2 = self._static_swap_views(anchors, positives)
+                static = self._static(anchors, positives)
+                v1, v2 = self._static_swap_views(anchors, positives, static)
         else:
             raise ValueError(
                 "RepresentationConfig.positive_pairs must be 'augment', 'temporal' or "
@@ -360,7 +367,7 @@ class Representation:
         inv = torch.as_tensor(inverse, device=self.device)
         same = inv[:, None] == inv[None, :]
         if cfg.positive_pairs == "static_swap" and not cfg.static_copies_negative:
-            same |= self.static_copies(anchors, positives)
+            same |= self.static_copies(anchors, positives, static)
         eye = torch.eye(len(inv), dtype=torch.bool, device=self.device)
         logits = logits.masked_fill(same & ~eye, float("-inf"))
         labels = torch.arange(len(inv), device=self.device)
