@@ -17,29 +17,37 @@ which the pixels that the step does *not* change are taken from another observat
 batch (below). Identical observations drawn twice into one batch are masked out of each other's
 negatives.
 
-``"static_swap"`` (2026-12-16): where the view is the whole map (Room, MiniHack), the same cell
-with a key picked up or a lock opened is another image, a few pixels away, and instance
-discrimination put such copies about as far apart as two neighbouring cells (cosine -0.15 to
-0.86, mean 0.60, on the 264 (cell, keys) states of an 11 x 11 Room after 400 steps on 300
-random walks; neighbouring cells -0.46 to 0.92, mean 0.18): ``S_I`` then held the same letter
-up to four times. What tells the agent's cell from the rest of the map needs no label: it is
-what the step changes. Each anchor ``s_t`` comes with its successor ``s_{t+1}``; a pixel is
-*moving* when some channel differs by more than ``static_tolerance`` between them (the agent's
-old and new cell), and *static* otherwise. Each view takes every pixel that is static in both
-the anchor and a donor (a random permutation of the batch) from the donor, with probability
-``swap_fraction``, and keeps the moving ones. Rows whose step changed nothing (a bump into a
-wall) are left as they are. The network so learns to ignore what the step leaves alone (keys,
-locks, eaten objects elsewhere) and to keep what it moves. The views alone are not enough: two
-copies drawn into one batch were still each other's negatives, and in the 2 M-step Room run of
-``a|e;c|d|b`` ``S_I`` held ``a``, ``b`` and ``c`` twice and ``d`` three times (cosine 0.76 to
-0.87 between copies, where 0.9 makes one state; 0.30 to 0.49 between ``a`` and ``c`` on
-neighbouring cells). So, unless ``static_copies_negative``, anchors that agree on every pixel
-that either one's step changes (``Representation.static_copies``) are masked out of each
-other's negatives, as identical anchors are. On the same Room data
-(``swap_fraction = 1``): copies 0.61 to 0.98, mean 0.91 (74 % of the pairs >= 0.9), neighbours
--0.42 to 0.69. In an egocentric view (Letter World) every step shifts the image, so the pixels
-static in a step are the uniform floor, which a donor's static pixels almost always match:
-there the views are nearly plain noisy copies.
+``"static_swap"`` (2026-12-16; off by default): where the view is the whole map (Room,
+MiniHack), the same cell with a key picked up or a lock opened is another image, a few pixels
+away, and instance discrimination put such copies about as far apart as two neighbouring cells
+(cosine -0.15 to 0.86, mean 0.60, on the 264 (cell, keys) states of an 11 x 11 Room after 400
+steps on 300 random walks; neighbouring cells -0.46 to 0.92, mean 0.18): ``S_I`` then held the
+same letter up to four times. What tells the agent's cell from the rest of the map needs no
+label: it is what the step changes. Each anchor ``s_t`` comes with its successor ``s_{t+1}``; a
+pixel is *moving* when some channel differs by more than ``static_tolerance`` between them (the
+agent's old and new cell), and *static* otherwise. Each view takes every pixel that is static in
+both the anchor and a donor (a random permutation of the batch) from the donor, with
+probability ``swap_fraction``, and keeps the moving ones. Rows whose step changed nothing (a
+bump into a wall) are left as they are. The network so learns to ignore what the step leaves
+alone (keys, locks, eaten objects elsewhere) and to keep what it moves. On the same Room data
+(``swap_fraction = 1``, views only): copies 0.61 to 0.98, mean 0.91 (74 % of the pairs >= 0.9),
+neighbours -0.42 to 0.69. Two copies drawn into one batch are still each other's negatives,
+though, so unless ``static_copies_negative``, anchors that agree on every pixel that either
+one's step changes (``Representation.static_copies``) are masked out of each other's negatives,
+as identical anchors are (random walks: copies 0.65 to 0.98, mean 0.92).
+
+Measured in the learner (Room 11 x 11, seed 0, 2 M steps; README, benchmark table): the copies
+come closer but mostly stay under ``similarity`` = 0.9 (0.76 to 0.87 in the run of
+``a|e;c|d|b``, whose ``S_I`` still held ``a``, ``b`` and ``c`` twice and ``d`` three times,
+accuracy 0.80 as without it; with the masking too, ``a``, ``b`` and ``c`` were held twice
+at 850 k steps). With
+``similarity = 0.75`` that run kept one copy and found ``e`` for the first time, but the 6
+tasks' mean accuracy was 0.23 against 0.27 by default, so the default stays "augment".
+
+In an egocentric view (Letter World) every step shifts the image, so the pixels static in a
+step are the uniform floor, which a donor's static pixels match: a swap changed no pixel on a
+2,000-step random walk of the 9 x 9 map, and the same updates give the same network as
+"augment" bit for bit (the donors come from a generator of their own; tested).
 
 ``kind = "pixels"`` replaces the network by the normalised, centred raw pixels (an ablation: no
 learned representation).
