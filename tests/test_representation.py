@@ -70,7 +70,7 @@ def test_static_swap_needs_successors_and_valid_settings():
     assert LearnerConfig.from_toml(cfg.to_toml()).representation.positive_pairs == "static_swap"
 
 
-def _room_walks(seed: int) -> tuple[np.ndarray, np.ndarray, object]:
+def _room_walks(seed: int) -> tuple[np.ndarray, np.random.Generator, object]:
     from gstlo_cli.envs.room import RoomEnv
 
     env = RoomEnv(size=7, letters=3, layout_seed=seed)
