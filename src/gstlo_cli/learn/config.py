@@ -220,8 +220,7 @@ class LearnerConfig(ConfigFile):
         r = self.representation
         _choice(r, "representation.", "kind", ("infonce", "pixels"))
         _choice(r, "representation.", "positive_pairs", ("augment", "temporal", "static_swap"))
-        if not 0.0 <= r.swap_fraction <= 1.0:
-            raise ConfigError("representation.swap_fraction", "must be in [0, 1]")
+        _unit_interval(r, "representation.", ["swap_fraction"])
         if not 0 <= r.static_tolerance <= 255:
             raise ConfigError("representation.static_tolerance", "must be in 0..255")
         _positive(r, "representation.", ["embed_dim", "batch_size"])

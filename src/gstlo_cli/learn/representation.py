@@ -40,9 +40,9 @@ Measured in the learner (Room 11 x 11, seed 0, 2 M steps; README, benchmark tabl
 come closer but mostly stay under ``similarity`` = 0.9 (0.76 to 0.87 in the run of
 ``a|e;c|d|b``, whose ``S_I`` still held ``a``, ``b`` and ``c`` twice and ``d`` three times,
 accuracy 0.80 as without it; with the masking too, ``a``, ``b`` and ``c`` were held twice
-at 850 k steps). With
-``similarity = 0.75`` that run kept one copy and found ``e`` for the first time, but the 6
-tasks' mean accuracy was 0.23 against 0.27 by default, so the default stays "augment".
+at 850 k steps). With ``similarity = 0.75`` that run kept one copy and found ``e`` for the
+first time, but the 6 tasks' mean accuracy was 0.23 against 0.27 by default, so the default
+stays "augment".
 
 In an egocentric view (Letter World) every step shifts the image, so the pixels static in a
 step are the uniform floor, which a donor's static pixels match: a swap changed no pixel on a
@@ -346,8 +346,8 @@ class Representation:
             return {}
         self._cache.clear()
         cfg = self.config
-        a = torch.as_tensor(anchors, device=self.device).float() / 255.0
         if cfg.positive_pairs == "augment":
+            a = torch.as_tensor(anchors, device=self.device).float() / 255.0
             v1, v2 = self._augment(a), self._augment(a)
         elif cfg.positive_pairs in ("temporal", "static_swap"):
             if positives is None:
@@ -356,7 +356,7 @@ class Representation:
                     "(the anchors' successors)"
                 )
             if cfg.positive_pairs == "temporal":
-                v1 = a
+                v1 = torch.as_tensor(anchors, device=self.device).float() / 255.0
                 v2 = torch.as_tensor(positives, device=self.device).float() / 255.0
             else:
                 static = self._static(anchors, positives)
