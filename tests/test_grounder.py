@@ -368,15 +368,57 @@ def test_borrowed_negatives_pass_the_path_in_order():
     failed_guidance = traj([y, P, Q, x], node="n2", cond=-1)  # guidance failed, passed anyway
     for t in (in_order, wrong_order, neither, own, failed_guidance):
         g.negative.add(t)
-    got = g._borrowed_negatives(0, "n2")
+    got = g._borrowed(0, "n2", g.negative)
     assert [(t.obs.tobytes(), t.cond_index) for t in got] == [
         (in_order.obs.tobytes(), 3),
         (failed_guidance.obs.tobytes(), 2),
     ]
     # at v0 every failure not collected for v0 itself qualifies, cut at its start
-    at_v0 = g._borrowed_negatives(0, "v0")
+    at_v0 = g._borrowed(0, "v0", g.negative)
     assert [t.cond_index for t in at_v0] == [0, 0]
     assert {t.node for t in at_v0} == {"n2"}
+
+
+def test_borrowed_positives_train_and_count_at_the_working_node():
+    """``borrow_positives``: successes stored for other nodes that pass the working node's path
+    in order are positives of eq. 5 there, cut at its state, and count towards
+    ``min_positive_per_node``; off, or at a reopened node, the node has none of its own."""
+    from gstlo_cli.learn.buffers import Trajectory
+    from gstlo_cli.learn.grounder import ImportantState
+    from gstlo_cli.learn.representation import RepresentationConfig
+
+    torch.set_num_threads(1)
+    for borrow, reopened in ((True, False), (False, False), (True, True)):
+        g = make_grounder(
+            representation=RepresentationConfig(kind="pixels"),
+            similarity=0.9999,
+            borrow_positives=borrow,
+        )
+        env = g.envs[0]
+
+        def view(*cells, env=env):
+            out = []
+            for cell in cells:
+                env.pos[0] = cell
+                out.append(env._obs()[0])
+            return np.stack(out)
+
+        P, x, y, z = (1, 1), (0, 2), (4, 4), (2, 1)
+        g.S_I.append(ImportantState(0, view(P)[0], 0, 0, 0, "v0", 0))
+        g._refresh_si()
+        fsm = g.rebuilt[0]
+        (n1,) = fsm.expand([0], np.random.default_rng(0))  # v0 -> n1 (P), working n1
+        if reopened:
+            fsm.reopened[n1] = []
+        for i in range(6):  # successes found at v0: x, P, then on to y and z
+            obs = view(x, P, y, z)
+            g.positive.add(Trajectory(obs, np.zeros(3, np.int64), True, 0, "v0", 0, i))
+            g.negative.add(Trajectory(view(P, y, x), np.zeros(2, np.int64), False, 0, n1, 0, 9))
+        got = g._borrowed(0, n1, g.positive)
+        assert [t.cond_index for t in got] == [1] * 6
+        g._discover(0)
+        trained = "importance_contrast" in g._losses
+        assert trained == (borrow and not reopened)
 
 
 def test_a_reopened_node_rewards_and_keeps_only_successes_that_avoid_its_children():

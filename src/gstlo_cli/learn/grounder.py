@@ -718,7 +718,12 @@ class Grounder:
         if known is not None:
             # A reopened node looks for the branches its known children do not explain.
             pos_all = [t for t in pos_all if t.novel]
+        borrowed = (
+            self._borrowed(k, node, self.positive) if known is None and cfg.borrow_positives else []
+        )
+        pos_all = pos_all + borrowed
         stats = self._node_stats[k]
+        positives = stats["positives"] + len(borrowed)  # the node's own and borrowed successes
         depth = fsm.depth(node) if node != "v0" else 0
         start = self._si_emb[int(fsm.graph.nodes[node]["state"])] if node != "v0" else None
         # Leaf test: episodes succeed right at the node's own important state.
@@ -737,7 +742,7 @@ class Grounder:
         if len(pos_all) >= icfg.min_positive:
             neg_all = self.negative.select(task=k, node=node, conditioned=True)
             if cfg.borrow_negatives and len(neg_all) < icfg.min_positive:
-                neg_all = neg_all + self._borrowed_negatives(k, node)
+                neg_all = neg_all + self._borrowed(k, node, self.negative)
         if neg_all:
             pos = choose(pos_all, icfg.max_trajectories, self.rng)
             neg = choose(neg_all, icfg.max_trajectories, self.rng)
@@ -778,7 +783,7 @@ class Grounder:
         if fsm.working_node is None:
             return
         # Expansion (lines 30-35).
-        if fsm.stale and stats["positives"] >= cfg.min_positive_per_node:
+        if fsm.stale and positives >= cfg.min_positive_per_node:
             cand = fsm.discovered.get(node, [])
             pending = self._pending[k]
             if cand and depth < self.max_depth:
@@ -820,7 +825,7 @@ class Grounder:
         evidence = (
             node != "v0"
             and fsm.stale
-            and stats["positives"] >= cfg.min_positive_per_node
+            and positives >= cfg.min_positive_per_node
             and bool(fsm.discovered.get(node))
         )
         # A reopened node whose runs almost never avoid its known children (every word after
@@ -839,23 +844,24 @@ class Grounder:
                 k,
                 "dead_end",
                 node=node,
-                positives=stats["positives"],
+                positives=positives,
                 candidates=len(fsm.discovered.get(node, [])),
                 stale=fsm.stale,
             )
             fsm.close_dead_end(self.rng)
             self._new_working_node(k)
 
-    def _borrowed_negatives(self, k: int, node: str) -> list[Trajectory]:
-        """Stored failures of task ``k`` not collected for ``node`` that pass its path's
-        important states in order, as trajectories cut where they reach the node's state
-        (``LearnerConfig.borrow_negatives``); the latest ``4 x importance.max_trajectories``
-        such failures are looked at. At ``v0`` (no path) every such failure qualifies."""
+    def _borrowed(self, k: int, node: str, buffer: TrajectoryBuffer) -> list[Trajectory]:
+        """Trajectories of task ``k`` stored in ``buffer`` (``B_P`` or ``B_N``) but not collected
+        for ``node`` that pass its path's important states in order, as trajectories cut where
+        they reach the node's state (``LearnerConfig.borrow_negatives`` and
+        ``borrow_positives``); the latest ``4 x importance.max_trajectories`` such trajectories
+        are looked at. At ``v0`` (no path) every such trajectory qualifies."""
         fsm = self.rebuilt[k]
         limit = 4 * self.config.importance.max_trajectories
-        others = [
-            t for t in self.negative.select(task=k) if not (t.node == node and t.conditioned)
-        ][-limit:]
+        others = [t for t in buffer.select(task=k) if not (t.node == node and t.conditioned)][
+            -limit:
+        ]
         if not others:
             return []
         path = fsm.path_states(node) if node != "v0" else []
