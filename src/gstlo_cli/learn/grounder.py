@@ -74,6 +74,13 @@ Decisions where the paper is vague are documented on ``LearnerConfig`` fields an
   conditioned failure is left to contrast with (a 9 x 9 run held 2,898 conditioned successes
   and 1 failure at its node, which was then given up on); failures stored for other nodes that
   pass the node's path in order are then used too (``borrow_negatives``).
+- Positives at a node (``borrow_positives``): the successes from which the parent chose the
+  node as a child pass its state and show what comes after it, but only the node's own
+  conditioned trajectories used to count, so every new node waited for ``pi_exp`` to succeed
+  from there again (one node of a 9 x 9 run waited 355 k steps for 19 successes). With the
+  option, stored successes of the task that pass the node's path in order are cut at its state
+  and used as positives too, and they count towards ``min_positive_per_node``; never at a
+  reopened node, whose positives must avoid its known children.
 - Checkpoints: ``state_dict`` holds everything but the episodes in progress (an environment's
   state cannot be saved in general). After ``load_state_dict`` the next ``run`` resets every
   environment with a seed derived from the run seed and the number of episodes so far;
