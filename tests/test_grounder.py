@@ -381,8 +381,8 @@ def test_borrowed_negatives_pass_the_path_in_order():
 
 def test_borrowed_positives_train_and_count_at_the_working_node():
     """``borrow_positives``: successes stored for other nodes that pass the working node's path
-    in order are positives of eq. 5 there, cut at its state, and count towards
-    ``min_positive_per_node``; off, or at a reopened node, the node has none of its own."""
+    in order are cut at its state, and L_omega trains on them while the node has no success of
+    its own; not when the option is off, nor at a reopened node."""
     from gstlo_cli.learn.buffers import Trajectory
     from gstlo_cli.learn.grounder import ImportantState
     from gstlo_cli.learn.representation import RepresentationConfig
