@@ -143,16 +143,18 @@ class LearnerConfig(ConfigFile):
     failed (pi_exp has learned to finish the task from there, so eq. 5 has nothing to contrast
     with), other stored failures of the task that pass the node's path in order are used too,
     cut where they reach its state (``Grounder._borrowed``); False: only the node's own."""
-    borrow_positives: bool = True
+    borrow_positives: bool = False
     """Stored successes of the task not collected for the working node that pass its path's
     important states in order are positives of eq. 5 there too, cut where they reach its state,
     and count towards min_positive_per_node (``Grounder._borrowed``; not at a reopened node,
     whose positives must avoid its known children). The successes from which a node's parent
     chose it as a child already show what comes after it; without them a node waits for
     pi_exp's own successes from there. Paper: "trajectories conditioned on the current working
-    node", which guidance "none" already reads as "passing its path in order". On by default
-    since 2026-12-16: on the 9 x 9 / 7-letter protocol, seeds 0 and 1, the 6 tasks each, the
-    mean grounding accuracy at 1 M steps went from 0.71 to 0.81 and from 0.57 to 0.67."""
+    node", which guidance "none" already reads as "passing its path in order". Off by default:
+    nodes expand sooner, but on the 9 x 9 / 7-letter protocol the accuracy at 1 M steps rose by
+    0.09 on average over 8 runs side by side (5 higher, 1 equal, 2 lower; -0.43 to +0.43),
+    within the spread, and two Room runs (11 x 11, 2 M steps) lost 0.20 each (README,
+    benchmark table)."""
     max_stale_trajectories: int = 400
     """A working node other than v0 with at least min_positive_per_node conditioned positives,
     candidates but no next state among them, and no new candidate in this many conditioned
