@@ -379,7 +379,7 @@ def test_borrowed_negatives_pass_the_path_in_order():
     assert {t.node for t in at_v0} == {"n2"}
 
 
-def test_borrowed_positives_train_and_count_at_the_working_node():
+def test_borrowed_positives_train_l_omega_at_the_working_node():
     """``borrow_positives``: successes stored for other nodes that pass the working node's path
     in order are cut at its state, and L_omega trains on them while the node has no success of
     its own; not when the option is off, nor at a reopened node."""
