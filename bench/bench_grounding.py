@@ -12,6 +12,16 @@ JSON with the mean accuracy at the budget, the target, and the machine.
 The full settings are cluster-sized (30 runs of 1-2 M steps): pass `--ray ADDRESS`, or
 `--workers N` on a bigger machine; `--tasks N --seeds M` runs the first part of the grid (the
 same tasks and seeds as the full one) and says so in the JSON.
+
+Two learner settings side by side: `--config A.toml` sets the learner's hyperparameters (the
+keys to change, as `gstlo ground --config` takes them), and `--against B.toml` (or `default`)
+runs the same grid with B at the same time (the workers split between the two grids, so both
+see the same load), then prints both arms and their cell-by-cell comparison
+(`evaluate.experiment.paired_comparison`: mean difference A - B, cells higher / equal / lower,
+a bootstrap interval and the sign test):
+
+    python bench/bench_grounding.py --setting letter --tasks 6 --seeds 3 \
+        --config bp.toml --against default --out results/bp-vs-default
 """
 
 from __future__ import annotations
@@ -47,6 +57,12 @@ def main() -> None:
     parser.add_argument("--ray", default=None, help="Ray cluster address")
     parser.add_argument("--tasks", type=int, default=None, help="fewer tasks (part of the grid)")
     parser.add_argument("--seeds", type=int, default=None, help="fewer seeds (part of the grid)")
+    parser.add_argument("--config", type=Path, default=None, help="learner config (TOML)")
+    parser.add_argument(
+        "--against",
+        default=None,
+        help="a second learner config (TOML, or 'default') run side by side and compared",
+    )
     args = parser.parse_args()
     extra, budget, target = SETTINGS[args.setting]
     extra = list(extra)
@@ -56,15 +72,72 @@ def main() -> None:
             extra[extra.index(flag) + 1] = str(value)
     budget = args.steps or budget
     out = args.out or Path("results") / f"bench-grounding-{args.setting}"
-    cmd = [sys.executable, "-m", "gstlo_cli", "experiment", *extra, "--methods", "gstlo"]
-    cmd += ["--steps", str(budget), "--out", str(out), "--json"]
-    cmd += ["--ray", args.ray] if args.ray else ["--workers", str(args.workers)]
+    arms = {"a": args.config}
+    if args.against is not None:
+        arms["b"] = None if args.against == "default" else Path(args.against)
+    for config in arms.values():
+        if config is not None and not config.is_file():
+            sys.stderr.write(f"bench_grounding: {config}: no such file\n")
+            raise SystemExit(2)
+    roots = {"a": out} if len(arms) == 1 else {arm: out / arm for arm in arms}
+    workers = args.workers if len(arms) == 1 else max(1, args.workers // len(arms))
+    commands, procs = {}, {}
     start = time.perf_counter()
-    done = subprocess.run(cmd, capture_output=True, text=True)
+    for arm, config in arms.items():
+        cmd = [sys.executable, "-m", "gstlo_cli", "experiment", *extra, "--methods", "gstlo"]
+        cmd += ["--steps", str(budget), "--out", str(roots[arm]), "--json"]
+        cmd += ["--ray", args.ray] if args.ray else ["--workers", str(workers)]
+        cmd += ["--config", str(config)] if config is not None else []
+        commands[arm] = cmd
+        procs[arm] = subprocess.Popen(
+            cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
+        )
+    errors = {arm: proc.communicate()[1] for arm, proc in procs.items()}
     wall = time.perf_counter() - start
-    if done.returncode not in (0, 1):
-        sys.stderr.write(done.stderr)
-        raise SystemExit(done.returncode)
+    for arm, proc in procs.items():
+        if proc.returncode not in (0, 1):
+            sys.stderr.write(errors[arm])
+            raise SystemExit(proc.returncode)
+    reports = {
+        arm: {
+            "config": str(arms[arm]) if arms[arm] is not None else "default",
+            "command": " ".join(commands[arm][1:]),
+            "panels": panels_at_budget(roots[arm]),
+        }
+        for arm in arms
+    }
+    report = {
+        "benchmark": "grounding",
+        "setting": args.setting,
+        "protocol": "full" if extra == full else "part of the grid",
+        "wall_seconds": wall,
+        "target_accuracy": target,
+    }
+    if len(arms) == 1:
+        report |= {
+            "command": reports["a"]["command"],
+            "config": reports["a"]["config"],
+            "panels": reports["a"]["panels"],
+            "meets_target": all(
+                p["accuracy_mean_at_budget"] >= target for p in reports["a"]["panels"].values()
+            ),
+        }
+    else:
+        from gstlo_cli.evaluate.experiment import paired_comparison
+
+        report |= {
+            "arms": reports,
+            "paired": {
+                metric: paired_comparison(roots["a"], roots["b"], metric)["panels"]
+                for metric in ("accuracy", "naming_accuracy")
+            },
+        }
+    report["machine"] = machine_info()
+    print(json.dumps(report, indent=2))
+
+
+def panels_at_budget(out: Path) -> dict:
+    """Per panel of the experiment under ``out``: runs and the mean metrics at its budget."""
     results = json.loads((out / "results.json").read_text())
     panels = {}
     for panel, methods in results["table"].items():
@@ -78,18 +151,7 @@ def main() -> None:
             "success_rate_mean_at_budget": stats["success_rate"][last]["mean"],
             "budget": int(last),
         }
-    report = {
-        "benchmark": "grounding",
-        "setting": args.setting,
-        "protocol": "full" if extra == full else "part of the grid",
-        "command": " ".join(cmd[1:]),
-        "wall_seconds": wall,
-        "panels": panels,
-        "target_accuracy": target,
-        "meets_target": all(p["accuracy_mean_at_budget"] >= target for p in panels.values()),
-        "machine": machine_info(),
-    }
-    print(json.dumps(report, indent=2))
+    return panels
 
 
 if __name__ == "__main__":

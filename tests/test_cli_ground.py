@@ -58,6 +58,25 @@ def test_bad_config_and_resume_targets_exit_2(tmp_path):
     assert result.exit_code == 2 and "no such run directory" in result.output
 
 
+def test_a_config_file_goes_over_the_methods_own_defaults(tmp_path):
+    from gstlo_cli.evaluate.methods import config_from_file
+
+    part = tmp_path / "part.toml"
+    part.write_text("borrow_positives = true\n")
+    b1 = config_from_file("baseline1", part)
+    assert b1.borrow_positives and not b1.pre_fr  # still eq. 5 without pre_FR
+    assert config_from_file("gstlo-random-explore", part).exploration == "random"
+    assert config_from_file("gstlo-options", part).guidance == "options"
+    against = tmp_path / "against.toml"
+    against.write_text('exploration = "ppo"\n')
+    result = ground(
+        "--task", "a;b", *TINY, "--method", "gstlo-random-explore", "--config", str(against),
+        "--out", str(tmp_path / "r"),
+    )  # fmt: skip
+    assert result.exit_code == 2 and "exploration" in result.output, result.output
+    assert "gstlo-random-explore" in result.output and not (tmp_path / "r").exists()
+
+
 def test_tiny_run_writes_its_run_directory(tmp_path, fast_config, monkeypatch):
     monkeypatch.chdir(tmp_path)
     out = tmp_path / "run"

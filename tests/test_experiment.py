@@ -81,6 +81,78 @@ def test_aggregation_of_hand_made_metric_files(tmp_path):
     assert summary["table"]["tiny"]["gstlo"]["accuracy"]["100"]["mean"] == pytest.approx(0.75)
 
 
+def test_a_config_file_reaches_every_gstlo_variant_over_its_own_defaults(tmp_path):
+    from gstlo_cli.learn.config import ConfigError
+
+    path = tmp_path / "bp.toml"
+    path.write_text("borrow_positives = true\n\n[importance]\nhidden_sizes = [32, 32]\n")
+    exp = _exp(methods=["gstlo", "baseline1", "naive-ppo"])
+    exp.overrides = ex.config_overrides(exp.methods, path, exp.overrides)
+    configs = {c.method: ex.cell_config(c) for c in ex.plan(exp, tmp_path)}
+    gstlo, b1, naive = configs["gstlo"], configs["baseline1"], configs["naive-ppo"]
+    assert gstlo.borrow_positives and gstlo.pre_fr
+    assert b1.borrow_positives and not b1.pre_fr  # baseline1 stays eq. 5 without pre_FR
+    assert gstlo.importance.hidden_sizes == (32, 32)  # a list in TOML, a tuple in the config
+    assert gstlo.representation.embed_dim == 32  # the experiment's own overrides are kept
+    assert not hasattr(naive, "borrow_positives")
+    # A file against a method's defining setting is refused before any run starts.
+    path.write_text("pre_fr = true\n")
+    with pytest.raises(ConfigError, match="pre_fr.*baseline1"):
+        ex.config_overrides(["gstlo", "baseline1"], path)
+    with pytest.raises(ValueError, match="none of naive-ppo"):
+        ex.config_overrides(["naive-ppo"], path)
+    path.write_text("no_such_key = 1\n")
+    with pytest.raises(ConfigError, match="no_such_key"):
+        ex.config_overrides(["gstlo"], path)
+
+
+def test_the_cli_takes_a_config_and_refuses_another_one_in_the_same_folder(tmp_path):
+    out = tmp_path / "grid"
+    one, two = tmp_path / "one.toml", tmp_path / "two.toml"
+    one.write_text("borrow_positives = true\n")
+    two.write_text("borrow_positives = false\n")
+    args = ["experiment", "--env", "letter", "--size", "5", "--letters", "2"]
+    args += ["--methods", "gstlo", "--tasks", "1", "--seeds", "1", "--steps", "400"]
+    args += ["--subgoals", "2", "--out", str(out)]
+    # The experiment that a first call with one.toml records (built as the CLI builds it,
+    # without running it here).
+    from gstlo_cli.cli.experiment import _build
+
+    exp = _build("letter", "gstlo", 1, 1, 400, 2, 5, 2, None, 0, None, False)
+    exp.overrides = ex.config_overrides(exp.methods, one, exp.overrides)
+    ex.save_experiment(exp, out, [])
+    same = CliRunner().invoke(app, [*args, "--config", str(one), "--aggregate-only", "--json"])
+    assert same.exit_code == 0, same.output  # the same options: this is that experiment
+    other = CliRunner().invoke(app, [*args, "--config", str(two), "--json"])
+    assert other.exit_code == 2 and "another experiment" in other.output, other.output
+    missing = CliRunner().invoke(app, [*args, "--config", str(tmp_path / "nope.toml")])
+    assert missing.exit_code == 2 and "nope.toml" in missing.output
+
+
+def test_paired_comparison_of_hand_made_summaries(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    values = {0: (1.0, 0.5), 1: (0.75, 0.75), 2: (0.5, 0.25), 3: (1.0, 0.5)}
+    for seed, (va, vb) in values.items():
+        for root, v in ((a, va), (b, vb)):
+            run = root / "letter-9x9" / "gstlo" / f"task0-seed{seed}"
+            run.mkdir(parents=True)
+            (run / "summary.json").write_text(json.dumps({"accuracy": v}))
+    lone = a / "letter-9x9" / "gstlo" / "task1-seed0"  # finished in A only
+    lone.mkdir(parents=True)
+    (lone / "summary.json").write_text(json.dumps({"accuracy": 0.0}))
+    out = ex.paired_comparison(a, b, "accuracy", resamples=2000)
+    p = out["panels"]["letter-9x9"]
+    assert p["pairs"] == 4 and p["unpaired"] == ["letter-9x9/gstlo/task1-seed0"]
+    assert p["a_mean"] == pytest.approx(0.8125) and p["b_mean"] == pytest.approx(0.5)
+    assert p["mean_difference"] == pytest.approx(0.3125)
+    assert (p["higher"], p["equal"], p["lower"]) == (3, 1, 0)
+    assert p["sign_test_p"] == pytest.approx(0.25)  # 2 * (1/2)**3
+    lo, hi = p["bootstrap_95ci"]
+    assert 0.0 <= lo <= 0.3125 <= hi <= 0.5  # within the smallest and largest difference
+    assert ex.sign_test(0, 0) == 1.0 and ex.sign_test(5, 5) == 1.0
+    assert ex.sign_test(1, 9) == pytest.approx(2 * 11 / 1024)
+
+
 def test_the_costly_method_runs_first_then_seed_major(tmp_path):
     exp = _exp(methods=["gstlo", "baseline2", "baseline1"], tasks=2, seeds=2)
     order = [(c.method, c.seed, c.task_index) for c in ex.plan(exp, tmp_path)]

@@ -76,6 +76,14 @@ def experiment_command(
             "on 10 unseen tasks per number of subgoals, e.g. '2,3,4'."
         ),
     ] = None,
+    config: Annotated[
+        Path | None,
+        typer.Option(
+            help="Learner hyperparameters for the GSTLO variants (gstlo, baseline1, "
+            "gstlo-options, gstlo-random-explore): a TOML file of the keys to change, as "
+            "gstlo ground --config takes; baseline2 and naive-ppo keep their defaults."
+        ),
+    ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print only a JSON summary.")] = False,
 ) -> None:
     """Run methods x random tasks x seeds and aggregate accuracy and success curves."""
@@ -97,6 +105,8 @@ def experiment_command(
             preset,
             quick,
         )
+        if config is not None:
+            exp.overrides = ex.config_overrides(exp.methods, config, exp.overrides)
         cells = ex.plan(exp, out)
     except (ValueError, EnvOptionError) as exc:
         fail(str(exc))

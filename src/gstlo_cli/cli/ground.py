@@ -74,7 +74,11 @@ def ground_command(
         int, typer.Option(help="Environment steps between checkpoints.")
     ] = 50_000,
     config: Annotated[
-        Path | None, typer.Option(help="Learner hyperparameters (TOML, see config.toml of a run).")
+        Path | None,
+        typer.Option(
+            help="Learner hyperparameters: a TOML file of the keys to change, over the "
+            "method's defaults (see config.toml of a run)."
+        ),
     ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print only a JSON summary.")] = False,
     resume: Annotated[
@@ -124,13 +128,13 @@ def ground_command(
                 fail("--envs must be at least 1")
             if checkpoint_every < 1:
                 fail("--checkpoint-every must be at least 1")
-            from gstlo_cli.evaluate.methods import check_method, default_config, load_config
+            from gstlo_cli.evaluate.methods import check_method, config_from_file, default_config
 
             try:
                 check_method(method)
             except ValueError as exc:
                 fail(f"--method: {exc}")
-            learner_config = load_config(method, config) if config else default_config(method)
+            learner_config = config_from_file(method, config) if config else default_config(method)
             if hasattr(learner_config, "validate"):
                 learner_config.validate()
             # Check the tasks against the map before any learning starts.

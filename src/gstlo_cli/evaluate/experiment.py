@@ -188,6 +188,32 @@ def quick_overrides(methods: Sequence[str]) -> dict[str, dict[str, Any]]:
     return out
 
 
+def config_overrides(
+    methods: Sequence[str], path: Path, base: dict[str, dict[str, Any]] | None = None
+) -> dict[str, dict[str, Any]]:
+    """``base`` (per-method overrides) with the keys of a ``--config`` file added for every
+    GSTLO variant among ``methods`` (the methods whose config is ``LearnerConfig``); the file's
+    values win, except ``metrics_every``, which the experiment sets for every run. Each such
+    method's config is built from the file once first (``methods.config_from_file``), so a bad
+    key or value, or a file that contradicts a method's defining setting, fails before any run
+    starts. ``ValueError`` when no method takes the file."""
+    from gstlo_cli.evaluate.methods import config_class, config_from_file
+    from gstlo_cli.learn.config import LearnerConfig, flatten_table, read_table
+
+    out = {m: dict(v) for m, v in (base or {}).items()}
+    takers = [m for m in methods if config_class(m) is LearnerConfig]
+    if not takers:
+        raise ValueError(
+            f"--config: learner hyperparameters apply to the GSTLO variants, and none of "
+            f"{', '.join(methods)} is one"
+        )
+    keys = flatten_table(read_table(path))
+    for m in takers:
+        config_from_file(m, path)
+        out[m] = {**out.get(m, {}), **keys}
+    return out
+
+
 # -- the grid ------------------------------------------------------------------------------
 
 
@@ -248,20 +274,24 @@ def plan(exp: Experiment, out: Path) -> list[Cell]:
 
 
 def cell_config(cell: Cell) -> Any:
-    """The method's default config with the experiment's overrides and metric interval."""
+    """The method's default config with the experiment's overrides and metric interval.
+
+    The overrides go through the config's own loading (``ConfigFile.from_dict``), as a
+    ``--config`` file does: unknown keys and bad values raise ``ConfigError``, and lists
+    become tuples where a field holds one."""
     from gstlo_cli.evaluate.methods import default_config
 
     cfg = default_config(cell.method)
+    table = cfg.to_dict()
     for key, value in {**cell.overrides, "metrics_every": cell.metrics_every}.items():
-        target = cfg
+        target = table
         *path, last = key.split(".")
         for part in path:
-            target = getattr(target, part)
-        if not hasattr(target, last):
-            raise ValueError(f"override {key!r}: {type(target).__name__} has no field {last!r}")
-        setattr(target, last, value)
-    cfg.validate()
-    return cfg
+            if not isinstance(target.get(part), dict):
+                raise ValueError(f"override {key!r}: {type(cfg).__name__} has no section {part!r}")
+            target = target[part]
+        target[last] = value
+    return type(cfg).from_dict(table)
 
 
 def cell_state(cell: Cell) -> str:
@@ -638,6 +668,80 @@ def write_report(exp: Experiment, out: Path) -> dict[str, Any]:
     }
     atomic_write_json(out / "results.json", summary)
     return {"aggregate": agg, "summary": summary, "markdown": table}
+
+
+def paired_comparison(
+    out_a: Path,
+    out_b: Path,
+    metric: str = "accuracy",
+    method: str = "gstlo",
+    resamples: int = 10_000,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Two grids of the same cells (two configs, say) compared cell by cell, per panel.
+
+    A cell is a run directory ``<panel>/<method>/task<i>-seed<s>`` with a ``summary.json`` in
+    both ``out_a`` and ``out_b``; its value is the summary's final ``metric``. Per panel:
+    ``pairs``, the means of A and B, ``mean_difference`` (A - B), how many cells A was
+    ``higher`` / ``equal`` / ``lower`` in, a 95 % percentile bootstrap interval of the mean
+    difference (``resamples`` draws of the cells, seeded), the two-sided exact sign-test p-value
+    over the cells that differ, every cell's pair, and the cells finished in one grid only
+    (``unpaired``, left out of the numbers). Paired, because runs of one task and seed differ far
+    less between two settings than between tasks: on the 9 x 9 protocol one task's accuracy
+    ranged 0.14 to 1.00 over seeds (README).
+    """
+    from gstlo_cli.evaluate.rundir import read_json
+
+    def finished(root: Path) -> dict[str, float | None]:
+        out = {}
+        for path in sorted(Path(root).glob(f"*/{method}/task*-seed*/summary.json")):
+            value = read_json(path, "run summary").get(metric)
+            out[str(path.parent.relative_to(root))] = None if value is None else float(value)
+        return out
+
+    a, b = finished(out_a), finished(out_b)
+    rng = np.random.default_rng(seed)
+    panels: dict[str, Any] = {}
+    for label in sorted(set(a) | set(b)):
+        panel = label.split("/")[0]
+        entry = panels.setdefault(panel, {"cells": {}, "unpaired": []})
+        if label in a and label in b and a[label] is not None and b[label] is not None:
+            entry["cells"][label] = [a[label], b[label]]
+        else:
+            entry["unpaired"].append(label)
+    for entry in panels.values():
+        pairs = np.array(list(entry["cells"].values()), dtype=np.float64).reshape(-1, 2)
+        diff = pairs[:, 0] - pairs[:, 1]
+        n = len(diff)
+        entry["pairs"] = n
+        if not n:
+            continue
+        draws = diff[rng.integers(0, n, size=(resamples, n))].mean(axis=1)
+        higher, lower = int((diff > 0).sum()), int((diff < 0).sum())
+        entry.update(
+            a_mean=float(pairs[:, 0].mean()),
+            b_mean=float(pairs[:, 1].mean()),
+            mean_difference=float(diff.mean()),
+            higher=higher,
+            equal=n - higher - lower,
+            lower=lower,
+            bootstrap_95ci=[float(np.percentile(draws, 2.5)), float(np.percentile(draws, 97.5))],
+            sign_test_p=sign_test(higher, lower),
+        )
+    return {"metric": metric, "method": method, "a": str(out_a), "b": str(out_b), "panels": panels}
+
+
+def sign_test(higher: int, lower: int) -> float:
+    """Two-sided exact sign-test p-value: the chance of a split at least this uneven between
+    ``higher`` and ``lower`` when each differing cell goes either way with probability 1/2."""
+    import math
+
+    n = higher + lower
+    if n == 0:
+        return 1.0
+    k = min(higher, lower)
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2**n
+    return min(1.0, 2 * tail)
 
 
 def save_experiment(exp: Experiment, out: Path, results: list[dict[str, Any]]) -> None:

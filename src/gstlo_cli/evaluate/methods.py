@@ -65,8 +65,39 @@ def default_config(method: str) -> Any:
     return LearnerConfig()
 
 
+#: The setting that makes each GSTLO variant the method it is (its value in ``default_config``).
+DEFINING_FIELDS = {
+    "baseline1": "pre_fr",
+    "gstlo-random-explore": "exploration",
+    "gstlo-options": "guidance",
+}
+
+
 def config_class(method: str) -> type:
     return type(default_config(method))
+
+
+def config_from_file(method: str, path: Path) -> Any:
+    """Hyperparameters from a user's ``.toml`` / ``.json`` file (``--config``) for ``method``.
+
+    The file's values go over the *method's* defaults, so a file that sets only
+    ``borrow_positives`` keeps ``baseline1`` without pre_FR (before 2026-12-16 they went over
+    ``LearnerConfig()``, and ``--method baseline1 --config F`` ran the full method unless F said
+    ``pre_fr = false``). A file that gives a method's defining setting (``DEFINING_FIELDS``)
+    another value is refused with a ``ConfigError`` naming the file, the key and the method.
+    """
+    from gstlo_cli.learn.config import ConfigError, merge_tables, read_table
+
+    base = default_config(method)
+    table = read_table(path)
+    key = DEFINING_FIELDS.get(method)
+    if key is not None and key in table and table[key] != getattr(base, key):
+        raise ConfigError(
+            key,
+            f"{path} sets {key} = {table[key]!r}, but {method} is the method with {key} = "
+            f"{getattr(base, key)!r}; leave the key out of the file or choose another method",
+        )
+    return type(base).from_dict(merge_tables(base.to_dict(), table))
 
 
 def load_config(method: str, path: Path) -> Any:

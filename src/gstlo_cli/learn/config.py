@@ -91,14 +91,52 @@ class ConfigFile:
     @classmethod
     def load(cls, path: str | Path) -> ConfigFile:
         """Read a ``.toml`` or ``.json`` file."""
-        p = Path(path)
-        try:
-            text = p.read_text(encoding="utf-8")
-        except OSError as exc:
-            raise ConfigError("<file>", f"cannot read {p}: {exc.strerror}") from exc
-        if p.suffix.lower() == ".json":
-            return cls.from_json(text)
-        return cls.from_toml(text)
+        return cls.from_dict(read_table(path))
+
+
+def read_table(path: str | Path) -> dict[str, Any]:
+    """The table of a ``.toml`` or ``.json`` config file, unchecked (``ConfigError`` when the
+    file cannot be read or parsed, naming the file)."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError("<file>", f"cannot read {p}: {exc.strerror}") from exc
+    json_file = p.suffix.lower() == ".json"
+    loads, error, kind = (
+        (json.loads, json.JSONDecodeError, "JSON")
+        if json_file
+        else (tomllib.loads, tomllib.TOMLDecodeError, "TOML")
+    )
+    try:
+        data = loads(text)
+    except error as exc:
+        raise ConfigError("<root>", f"{p} is not valid {kind}: {exc}") from exc
+    if not isinstance(data, dict):
+        raise ConfigError("<root>", f"{p}: expected a table/object, got {type(data).__name__}")
+    return data
+
+
+def merge_tables(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    """``base`` with the values of ``over`` on top, nested tables merged key by key."""
+    out = dict(base)
+    for key, value in over.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = merge_tables(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def flatten_table(table: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Dotted keys (``ppo.lr``) for the values of a nested table."""
+    out: dict[str, Any] = {}
+    for key, value in table.items():
+        if isinstance(value, dict):
+            out.update(flatten_table(value, f"{prefix}{key}."))
+        else:
+            out[prefix + key] = value
+    return out
 
 
 @dataclass
