@@ -20,7 +20,14 @@ ablations) on a torus, no walls. Registered as ``gstlo/Letter-v0``.
 Decision: the default time limit is ``round(100 * n**2 / 81)`` steps: 100 for the 9 x 9 map, where
 the longest shortest path between two cells on the torus is 8 steps, so a sequence of all 7
 letters needs at most 56 steps and a random explorer still visits most of the map; the limit
-scales with the number of cells (60 for 7 x 7, 149 for 11 x 11).
+scales with the number of cells (60 for 7 x 7, 149 for 11 x 11). LTL2Action's Letter World
+allows 500 steps on 7 x 7. Measured on the 9 x 9 map with 7 letters (layout seed 0, 2026-12-16,
+1,024 episodes of uniform random actions per cell): ``d&(b;c&f;a)&(e|g)`` succeeds in 0.3 % of
+the episodes at 100 steps, 6.7 % at 200, 64 % at 500; ``c&((e;d)|(a;g))&(b;f)`` in 1.8 %, 18 %
+and 85 %. Yet the GSTLO learner did worse at 200 on the first of them (seeds 0 and 1: 0.14 and
+0.29 at 1 M steps, against 0.71 and 0.14 at 100): its 599 conditioned successes at the node of
+``b`` were long walks that pass every letter, as the failures do, and eq. 5 found no next
+state there in 855 k steps. So the limit stays 100; ``max_steps`` changes it.
 """
 
 from __future__ import annotations
