@@ -75,10 +75,16 @@ def main() -> None:
     arms = {"a": args.config}
     if args.against is not None:
         arms["b"] = None if args.against == "default" else Path(args.against)
-    for config in arms.values():
-        if config is not None and not config.is_file():
-            sys.stderr.write(f"bench_grounding: {config}: no such file\n")
-            raise SystemExit(2)
+    from gstlo_cli.evaluate.experiment import config_overrides
+
+    for config in arms.values():  # a bad file fails here, before either grid starts
+        if config is None:
+            continue
+        try:
+            config_overrides(["gstlo"], config)
+        except ValueError as exc:
+            sys.stderr.write(f"bench_grounding: {config}: {exc}\n")
+            raise SystemExit(2) from None
     roots = {"a": out} if len(arms) == 1 else {arm: out / arm for arm in arms}
     workers = args.workers if len(arms) == 1 else max(1, args.workers // len(arms))
     commands, procs = {}, {}
