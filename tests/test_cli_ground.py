@@ -56,6 +56,9 @@ def test_bad_config_and_resume_targets_exit_2(tmp_path):
     assert result.exit_code == 2 and "train_every" in result.output
     result = ground("--resume", str(tmp_path / "nothing"))
     assert result.exit_code == 2 and "no such run directory" in result.output
+    # A resumed run keeps its own settings: what would silently be ignored is refused.
+    result = ground("--resume", str(tmp_path / "nothing"), "--config", str(bad), "--size", "5")
+    assert result.exit_code == 2 and "--config, --size cannot be given" in result.output
 
 
 def test_a_config_file_goes_over_the_methods_own_defaults(tmp_path):

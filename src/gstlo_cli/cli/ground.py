@@ -97,6 +97,31 @@ def ground_command(
     import torch
 
     torch.set_num_threads(threads)
+    if resume is not None:
+        # A resumed run keeps the settings it was started with (so that it ends where the
+        # uninterrupted run ends); only --steps may change its budget.
+        given = {
+            "--task": task,
+            "--out": out,
+            "--config": config,
+            **_env_options(
+                **{
+                    "--size": size,
+                    "--letters": letters,
+                    "--symbols": symbols,
+                    "--layout-seed": layout_seed,
+                    "--obs": obs,
+                    "--noise": noise,
+                    "--max-steps": max_steps,
+                }
+            ),
+        }
+        named = [flag for flag, value in given.items() if value is not None]
+        if named:
+            fail(
+                f"--resume continues {resume} with the settings it was started with; "
+                f"{', '.join(named)} cannot be given with it (only --steps can)"
+            )
     try:
         if resume is not None:
             from gstlo_cli.evaluate.grounding import resume_run
