@@ -189,10 +189,10 @@ class LearnerConfig(ConfigFile):
     chose it as a child already show what comes after it; without them a node waits for
     pi_exp's own successes from there. Paper: "trajectories conditioned on the current working
     node", which guidance "none" already reads as "passing its path in order". Off by default:
-    nodes expand sooner, but on the 9 x 9 / 7-letter protocol the accuracy at 1 M steps rose by
-    0.09 on average over 8 runs side by side (5 higher, 1 equal, 2 lower; -0.43 to +0.43),
-    within the spread, and two Room runs (11 x 11, 2 M steps) lost 0.20 each (README,
-    benchmark table)."""
+    nodes expand sooner, but on the 9 x 9 / 7-letter protocol at 1 M steps the 18 cells of seeds
+    0 to 2 side by side gave 0.73 with it and 0.69 without (mean difference +0.04, 95 %
+    bootstrap interval -0.05 to +0.13; 7 higher, 7 equal, 4 lower), and two Room runs
+    (11 x 11, 2 M steps) lost 0.20 each (README, benchmark table)."""
     max_stale_trajectories: int = 400
     """A working node other than v0 with at least min_positive_per_node conditioned positives,
     candidates but no next state among them, and no new candidate in this many conditioned
