@@ -134,7 +134,16 @@ class ImportanceConfig:
     lr: float = 1e-3
     """Adam learning rate."""
     steps_per_round: int = 50
-    """Gradient steps of eq. 5 per training period T (Algorithm 1, line 18)."""
+    """Gradient steps of eq. 5 per training period T (Algorithm 1, line 18; the paper gives no
+    number). ``L_omega`` is reset at each new working node. Trained afresh on the stored
+    trajectories of the working nodes of 6 checkpoints (9 x 9, 2026-12-16), the first state
+    passed kappa after 3, 3, 3 and 7 rounds of 50 steps and not within 8 rounds at the other
+    two nodes (a round is about 8 k environment steps there); with 400 steps, after 1, 1, 1, 1,
+    2 and 5 rounds, spurious candidates (cells that are no letter) as early as true ones. In
+    the learner, 400 gave 0.77 against 0.66 on 12 cells of the 9 x 9 / 7-letter protocol side
+    by side (+0.12, 95 % bootstrap interval -0.02 to +0.27; 7 higher, 2 equal, 3 lower): not
+    shown beyond the spread, and Room not measured alike, so 50 stays (README, benchmark
+    table)."""
     pairs_per_step: int = 128
     """(positive, negative) segment pairs per gradient step."""
     l1_penalty: float = 0.05
