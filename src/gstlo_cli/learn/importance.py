@@ -142,8 +142,8 @@ class ImportanceConfig:
     2 and 5 rounds, spurious candidates (cells that are no letter) as early as true ones. In
     the learner, 400 gave 0.77 against 0.66 on 12 cells of the 9 x 9 / 7-letter protocol side
     by side (+0.12, 95 % bootstrap interval -0.02 to +0.27; 7 higher, 2 equal, 3 lower): not
-    shown beyond the spread, and Room not measured alike, so 50 stays (README, benchmark
-    table)."""
+    shown beyond the spread. On Room it was run only on the two tasks that never find a state
+    (still 0.00), so 50 stays (README, benchmark table)."""
     pairs_per_step: int = 128
     """(positive, negative) segment pairs per gradient step."""
     l1_penalty: float = 0.05
