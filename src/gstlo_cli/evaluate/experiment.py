@@ -686,9 +686,11 @@ def paired_comparison(
     ``higher`` / ``equal`` / ``lower`` in, a 95 % percentile bootstrap interval of the mean
     difference (``resamples`` draws of the cells, seeded), the two-sided exact sign-test p-value
     over the cells that differ, every cell's pair, and the cells finished in one grid only
-    (``unpaired``, left out of the numbers). Paired, because runs of one task and seed differ far
-    less between two settings than between tasks: on the 9 x 9 protocol one task's accuracy
-    ranged 0.14 to 1.00 over seeds (README).
+    (``unpaired``, left out of the numbers). Paired, so that the difficulty of each task and
+    seed drops out of the difference. On the 9 x 9 protocol that removes less than one would
+    hope, since a single run of a cell is noisy already: over the 18 pairs of
+    ``borrow_positives`` (2026-12-16) the two arms' accuracies correlated at 0.61 and the
+    differences had a standard deviation of 0.19, against 0.20 and 0.23 for the arms.
     """
     from gstlo_cli.evaluate.rundir import read_json
 
