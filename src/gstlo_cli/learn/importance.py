@@ -140,10 +140,10 @@ class ImportanceConfig:
     passed kappa after 3, 3, 3 and 7 rounds of 50 steps and not within 8 rounds at the other
     two nodes (a round is about 8 k environment steps there); with 400 steps, after 1, 1, 1, 1,
     2 and 5 rounds, spurious candidates (cells that are no letter) as early as true ones. In
-    the learner, 400 gave 0.77 against 0.66 on 12 cells of the 9 x 9 / 7-letter protocol side
-    by side (+0.12, 95 % bootstrap interval -0.02 to +0.27; 7 higher, 2 equal, 3 lower): not
-    shown beyond the spread. On Room it was run only on the two tasks that never find a state
-    (still 0.00), so 50 stays (README, benchmark table)."""
+    the learner, 400 gave 0.79 against 0.69 on the 18 cells of seeds 0 to 2 of the 9 x 9 /
+    7-letter protocol side by side (+0.10, 95 % bootstrap interval 0.00 to +0.21; 9 higher,
+    6 equal, 3 lower; naming 0.12 against 0.17). On Room it was run only on the two tasks that
+    never find a state (still 0.00), so 50 stays (README, benchmark table)."""
     pairs_per_step: int = 128
     """(positive, negative) segment pairs per gradient step."""
     l1_penalty: float = 0.05
