@@ -690,7 +690,7 @@ def paired_comparison(
     seed drops out of the difference. On the 9 x 9 protocol that removes less than one would
     hope, since a single run of a cell is noisy already: over the 18 pairs of
     ``borrow_positives`` (2026-12-16) the two arms' accuracies correlated at 0.61 and the
-    differences had a standard deviation of 0.19, against 0.20 and 0.23 for the arms.
+    differences had a standard deviation of 0.19, against 0.20 and 0.22 for the arms.
     """
     from gstlo_cli.evaluate.rundir import read_json
 
