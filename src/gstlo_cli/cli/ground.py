@@ -104,17 +104,13 @@ def ground_command(
             "--task": task,
             "--out": out,
             "--config": config,
-            **_env_options(
-                **{
-                    "--size": size,
-                    "--letters": letters,
-                    "--symbols": symbols,
-                    "--layout-seed": layout_seed,
-                    "--obs": obs,
-                    "--noise": noise,
-                    "--max-steps": max_steps,
-                }
-            ),
+            "--size": size,
+            "--letters": letters,
+            "--symbols": symbols,
+            "--layout-seed": layout_seed,
+            "--obs": obs,
+            "--noise": noise,
+            "--max-steps": max_steps,
         }
         named = [flag for flag, value in given.items() if value is not None]
         if named:

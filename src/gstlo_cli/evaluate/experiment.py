@@ -194,10 +194,10 @@ def config_overrides(
     """``base`` (per-method overrides) with the keys of a ``--config`` file added for every
     GSTLO variant among ``methods`` (the methods whose config is ``LearnerConfig``); the file's
     values win, except ``metrics_every``, which the experiment sets for every run. Each such
-    method's config is built from the file once first (``methods.config_from_file``), so a bad
+    method's config is built from the file once first (``methods.config_from_table``), so a bad
     key or value, or a file that contradicts a method's defining setting, fails before any run
     starts. ``ValueError`` when no method takes the file."""
-    from gstlo_cli.evaluate.methods import config_class, config_from_file
+    from gstlo_cli.evaluate.methods import config_class, config_from_table
     from gstlo_cli.learn.config import LearnerConfig, flatten_table, read_table
 
     out = {m: dict(v) for m, v in (base or {}).items()}
@@ -207,9 +207,10 @@ def config_overrides(
             f"--config: learner hyperparameters apply to the GSTLO variants, and none of "
             f"{', '.join(methods)} is one"
         )
-    keys = flatten_table(read_table(path))
+    table = read_table(path)
+    keys = flatten_table(table)
     for m in takers:
-        config_from_file(m, path)
+        config_from_table(m, table, path)
         out[m] = {**out.get(m, {}), **keys}
     return out
 

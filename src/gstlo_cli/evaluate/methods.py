@@ -86,15 +86,21 @@ def config_from_file(method: str, path: Path) -> Any:
     ``pre_fr = false``). A file that gives a method's defining setting (``DEFINING_FIELDS``)
     another value is refused with a ``ConfigError`` naming the file, the key and the method.
     """
-    from gstlo_cli.learn.config import ConfigError, merge_tables, read_table
+    from gstlo_cli.learn.config import read_table
+
+    return config_from_table(method, read_table(path), path)
+
+
+def config_from_table(method: str, table: dict[str, Any], source: Path) -> Any:
+    """``config_from_file`` for a table already read from ``source``."""
+    from gstlo_cli.learn.config import ConfigError, merge_tables
 
     base = default_config(method)
-    table = read_table(path)
     key = DEFINING_FIELDS.get(method)
     if key is not None and key in table and table[key] != getattr(base, key):
         raise ConfigError(
             key,
-            f"{path} sets {key} = {table[key]!r}, but {method} is the method with {key} = "
+            f"{source} sets {key} = {table[key]!r}, but {method} is the method with {key} = "
             f"{getattr(base, key)!r}; leave the key out of the file or choose another method",
         )
     return type(base).from_dict(merge_tables(base.to_dict(), table))

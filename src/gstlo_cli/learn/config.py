@@ -63,16 +63,8 @@ class ConfigFile:
         return json.dumps(self.to_dict(), indent=2, sort_keys=True)
 
     @classmethod
-    def _from_text(cls, text: str, loads: Any, error: type[Exception], kind: str) -> ConfigFile:
-        try:
-            data = loads(text)
-        except error as exc:
-            raise ConfigError("<root>", f"not valid {kind}: {exc}") from exc
-        return cls.from_dict(data)
-
-    @classmethod
     def from_json(cls, text: str) -> ConfigFile:
-        return cls._from_text(text, json.loads, json.JSONDecodeError, "JSON")
+        return cls.from_dict(parse_table(text, "JSON"))
 
     def to_toml(self) -> str:
         data = self.to_dict()
@@ -86,12 +78,29 @@ class ConfigFile:
 
     @classmethod
     def from_toml(cls, text: str) -> ConfigFile:
-        return cls._from_text(text, tomllib.loads, tomllib.TOMLDecodeError, "TOML")
+        return cls.from_dict(parse_table(text, "TOML"))
 
     @classmethod
     def load(cls, path: str | Path) -> ConfigFile:
         """Read a ``.toml`` or ``.json`` file."""
         return cls.from_dict(read_table(path))
+
+
+_PARSERS = {
+    "JSON": (json.loads, json.JSONDecodeError),
+    "TOML": (tomllib.loads, tomllib.TOMLDecodeError),
+}
+
+
+def parse_table(text: str, kind: str, source: Path | None = None) -> Any:
+    """``text`` parsed as ``kind`` ("TOML" or "JSON"); ``ConfigError`` (naming ``source`` when
+    given) when it does not parse."""
+    loads, error = _PARSERS[kind]
+    try:
+        return loads(text)
+    except error as exc:
+        where = f"{source} is " if source is not None else ""
+        raise ConfigError("<root>", f"{where}not valid {kind}: {exc}") from exc
 
 
 def read_table(path: str | Path) -> dict[str, Any]:
@@ -102,16 +111,7 @@ def read_table(path: str | Path) -> dict[str, Any]:
         text = p.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError("<file>", f"cannot read {p}: {exc.strerror}") from exc
-    json_file = p.suffix.lower() == ".json"
-    loads, error, kind = (
-        (json.loads, json.JSONDecodeError, "JSON")
-        if json_file
-        else (tomllib.loads, tomllib.TOMLDecodeError, "TOML")
-    )
-    try:
-        data = loads(text)
-    except error as exc:
-        raise ConfigError("<root>", f"{p} is not valid {kind}: {exc}") from exc
+    data = parse_table(text, "JSON" if p.suffix.lower() == ".json" else "TOML", p)
     if not isinstance(data, dict):
         raise ConfigError("<root>", f"{p}: expected a table/object, got {type(data).__name__}")
     return data
