@@ -11,7 +11,8 @@ JSON with the mean accuracy at the budget, the target, and the machine.
 
 The full settings are cluster-sized (30 runs of 1-2 M steps): pass `--ray ADDRESS`, or
 `--workers N` on a bigger machine; `--tasks N --seeds M` runs the first part of the grid (the
-same tasks and seeds as the full one) and says so in the JSON.
+same tasks and seeds as the full one) and says so in the JSON; a later call with more tasks or
+seeds and the same `--out` runs only the cells it adds.
 
 Two learner settings side by side: `--config A.toml` sets the learner's hyperparameters (the
 keys to change, as `gstlo ground --config` takes them), and `--against B.toml` (or `default`)

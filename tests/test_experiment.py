@@ -160,6 +160,20 @@ def test_the_costly_method_runs_first_then_seed_major(tmp_path):
     assert order[4:] == [(m, s, i) for s in (0, 1) for i in (0, 1) for m in ("gstlo", "baseline1")]
 
 
+def test_a_grid_grows_by_tasks_and_seeds_only(tmp_path):
+    small = _exp(tasks=2, seeds=1)
+    big = _exp(tasks=4, seeds=3)
+    # The small grid's cells are cells of the big one: the same tasks first, the same roots.
+    assert ex.panel_tasks(big, TINY)[:2] == ex.panel_tasks(small, TINY)
+    small_cells = {(c.root, c.task) for c in ex.plan(small, tmp_path)}
+    assert small_cells < {(c.root, c.task) for c in ex.plan(big, tmp_path)}
+    assert ex.grows(small, small) and ex.grows(small, big)
+    assert ex.grows(small, _exp(tasks=2, seeds=5))
+    assert not ex.grows(big, small)  # fewer seeds: the folder holds cells outside the grid
+    assert not ex.grows(small, _exp(tasks=4, seeds=3, steps=800))
+    assert not ex.grows(small, _exp(tasks=4, seeds=3, overrides={}))
+
+
 def test_a_rerun_skips_finished_runs_and_resumes_cut_off_ones(tmp_path):
     from gstlo_cli.evaluate.grounding import GroundJob, start_run
     from gstlo_cli.evaluate.rundir import read_jsonl
@@ -249,6 +263,19 @@ def test_cli_runs_a_tiny_grid_and_refuses_another_experiment_in_the_same_folder(
     assert again.exit_code == 0 and json.loads(again.stdout)["runs"][0]["status"] == "skipped"
     other = CliRunner().invoke(app, [a if a != "128" else "256" for a in args])
     assert other.exit_code == 2 and "another experiment" in other.output
+    # More seeds with the same other options grow the experiment: only the new cell runs.
+    seeds = args.index("--seeds") + 1
+    more = CliRunner().invoke(app, [*args[:seeds], "2", *args[seeds + 1 :]])
+    assert more.exit_code == 0, more.output
+    status = {r["cell"]: r["status"] for r in json.loads(more.stdout)["runs"]}
+    assert status == {
+        "letter-size5-letters2/naive-ppo/task0-seed0": "skipped",
+        "letter-size5-letters2/naive-ppo/task0-seed1": "finished",
+    }, status
+    assert ex.load_experiment(tmp_path).seeds == 2
+    # Fewer than that is refused now: the report would count the cells outside the grid.
+    fewer = CliRunner().invoke(app, args)
+    assert fewer.exit_code == 2 and "another experiment" in fewer.output
     bad = CliRunner().invoke(app, ["experiment", "--out", str(tmp_path / "x"), "--methods", "nope"])
     assert bad.exit_code == 2 and "unknown method" in bad.output
 

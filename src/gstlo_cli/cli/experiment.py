@@ -1,8 +1,10 @@
 """``gstlo experiment``: the grid of methods x random tasks x seeds behind the paper's figures.
 
 Runs every cell (a local process pool by default, a Ray cluster with ``--ray``), skipping
-finished runs and resuming cut-off ones, then aggregates into ``results.csv``, ``results.md``,
-``results.json`` and one PNG per metric under ``--out`` (see ``evaluate.experiment``).
+finished runs and resuming cut-off ones (more ``--tasks`` or ``--seeds`` with the same other
+options in the same ``--out`` add cells to an experiment), then aggregates into
+``results.csv``, ``results.md``, ``results.json`` and one PNG per metric under ``--out`` (see
+``evaluate.experiment``).
 Exit 0 when every run finished, 1 when some failed (the others are still aggregated), 2 for bad
 input.
 """
@@ -115,10 +117,10 @@ def experiment_command(
     if workers < 1:
         fail("--workers must be at least 1")
     previous = ex.load_experiment(out)
-    if previous is not None and previous.to_json() != exp.to_json():
+    if previous is not None and not ex.grows(previous, exp):
         fail(
-            f"{out} holds another experiment (see {out / ex.STATUS_FILE}); use a new --out or "
-            "the same options"
+            f"{out} holds another experiment (see {out / ex.STATUS_FILE}); use a new --out, or "
+            "the same options (more --tasks or --seeds add cells to it)"
         )
     results: list[dict] = []
     if not aggregate_only:

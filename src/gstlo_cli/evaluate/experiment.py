@@ -12,7 +12,8 @@ Cells run in a local process pool (``workers`` at a time; each worker uses one t
 ``workers`` is about the number of cores used) or on a Ray cluster (``ray_address``; Ray is the
 scheduler, one CPU per cell). A rerun skips cells whose ``summary.json`` exists and resumes the
 ones that were cut off (``grounding.resume_run``); a failed cell is recorded with its error
-and the others go on.
+and the others go on. The same grid with more tasks or seeds may run in the folder of a smaller
+one (``grows``): it runs only the cells it adds.
 
 Aggregation (``aggregate``): each run's ``metrics.jsonl`` (keys ``env_steps``, ``accuracy``,
 ``naming_accuracy``, ``success_rate``) is a step curve; a point ``(0, 0)`` is put in front (no
@@ -761,6 +762,25 @@ def save_experiment(exp: Experiment, out: Path, results: list[dict[str, Any]]) -
     for r in results:
         status[r["cell"]] = {k: v for k, v in r.items() if k != "cell"}
     atomic_write_json(path, {"experiment": exp.to_json(), "cells": status})
+
+
+#: Fields by which an experiment may grow in the folder of a smaller one.
+GROWABLE = ("tasks", "seeds")
+
+
+def grows(previous: Experiment, exp: Experiment) -> bool:
+    """Whether ``exp`` is ``previous`` or the same grid with more tasks or seeds (``GROWABLE``).
+
+    The random tasks and the seeds of a smaller grid are the first ones of a bigger one
+    (``sample_tasks`` draws in order; seeds are ``range(seeds)``), so every finished cell of
+    ``previous`` is a cell of ``exp``, and running ``exp`` in the same folder runs only the
+    cells it adds. A smaller grid is not accepted: the report aggregates every run directory
+    in the folder, so it would count cells outside the grid."""
+    old, new = previous.to_json(), exp.to_json()
+    if any(new[k] < old[k] for k in GROWABLE):
+        return False
+    rest = [k for k in old if k not in GROWABLE]
+    return all(old[k] == new.get(k) for k in rest) and set(old) == set(new)
 
 
 def load_experiment(out: Path) -> Experiment | None:
