@@ -434,6 +434,9 @@ def test_a_reopened_node_rewards_and_keeps_only_successes_that_avoid_its_childre
     env = TinyLetterVec(8, task, letters)
     cfg = small_ppo(small_config(representation=RepresentationConfig(kind="pixels")))
     cfg.similarity = 0.9999
+    # v0 must stay the reopened working node for the whole run: with the default 400 steps of
+    # eq. 5 per period it is expanded at 1,608 steps here, and the phase under test ends.
+    cfg.importance.steps_per_round = 50
     g = Grounder(env, [task], cfg, seed=0)
     env.pos[0] = letters["c"]
     g.S_I.append(ImportantState(0, env._obs()[0], 0, 0, 0, "v0", 0))

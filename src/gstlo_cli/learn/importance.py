@@ -133,17 +133,19 @@ class ImportanceConfig:
     "position" in the segment after repeats are removed (eq. 6 / 5 as printed)."""
     lr: float = 1e-3
     """Adam learning rate."""
-    steps_per_round: int = 50
+    steps_per_round: int = 400
     """Gradient steps of eq. 5 per training period T (Algorithm 1, line 18; the paper gives no
     number). ``L_omega`` is reset at each new working node. Trained afresh on the stored
     trajectories of the working nodes of 6 checkpoints (9 x 9, 2026-12-16), the first state
     passed kappa after 3, 3, 3 and 7 rounds of 50 steps and not within 8 rounds at the other
     two nodes (a round is about 8 k environment steps there); with 400 steps, after 1, 1, 1, 1,
     2 and 5 rounds, spurious candidates (cells that are no letter) as early as true ones. In
-    the learner, 400 gave 0.79 against 0.69 on the 18 cells of seeds 0 to 2 of the 9 x 9 /
-    7-letter protocol side by side (+0.10, 95 % bootstrap interval 0.00 to +0.21; 9 higher,
-    6 equal, 3 lower; naming 0.12 against 0.17). On Room it was run only on the two tasks that
-    never find a state (still 0.00), so 50 stays (README, benchmark table)."""
+    the learner, on the 24 cells of seeds 0 to 3 of the 9 x 9 / 7-letter protocol side by side,
+    400 gave 0.78 against 0.68 with 50 (+0.10, 95 % bootstrap interval +0.01 to +0.18; 12
+    higher, 7 equal, 5 lower). On Room 11 x 11 the two tasks that found the most states gave
+    0.60 and 0.40 against 0.40 and 0.40, and two that never find one stayed at 0.00. 400 is
+    the default since 2026-12-17; 50, the default before, is a config away
+    (docs/benchmarks.md)."""
     pairs_per_step: int = 128
     """(positive, negative) segment pairs per gradient step."""
     l1_penalty: float = 0.05
