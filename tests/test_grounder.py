@@ -154,6 +154,9 @@ def small_config(**overrides) -> LearnerConfig:
     cfg.representation.warmup_steps = 60
     cfg.representation.batch_size = 64
     cfg.importance.max_trajectories = 32
+    # Tiny maps: 50 steps of eq. 5 per period (the default before 2026-12-17) are plenty, and
+    # the default 400 doubled the label-blindness runs (13.5 s against 6.8 s each, measured).
+    cfg.importance.steps_per_round = 50
     cfg.ff.updates_per_round = 5
     cfg.ff.batch_size = 64
     for k, v in overrides.items():
@@ -434,9 +437,6 @@ def test_a_reopened_node_rewards_and_keeps_only_successes_that_avoid_its_childre
     env = TinyLetterVec(8, task, letters)
     cfg = small_ppo(small_config(representation=RepresentationConfig(kind="pixels")))
     cfg.similarity = 0.9999
-    # v0 must stay the reopened working node for the whole run: with the default 400 steps of
-    # eq. 5 per period it is expanded at 1,608 steps here, and the phase under test ends.
-    cfg.importance.steps_per_round = 50
     g = Grounder(env, [task], cfg, seed=0)
     env.pos[0] = letters["c"]
     g.S_I.append(ImportantState(0, env._obs()[0], 0, 0, 0, "v0", 0))
