@@ -156,6 +156,8 @@ def small_config(**overrides) -> LearnerConfig:
     cfg.importance.max_trajectories = 32
     # Tiny maps: 50 steps of eq. 5 per period (the default before 2026-12-17) are plenty, and
     # the default 400 doubled the label-blindness runs (13.5 s against 6.8 s each, measured).
+    # It also keeps v0 reopened for the whole run of the reopened-node test (with 400 it is
+    # expanded at 1,608 steps there, and the phase that test checks ends).
     cfg.importance.steps_per_round = 50
     cfg.ff.updates_per_round = 5
     cfg.ff.batch_size = 64

@@ -779,8 +779,11 @@ def grows(previous: Experiment, exp: Experiment) -> bool:
     old, new = previous.to_json(), exp.to_json()
     if any(new[k] < old[k] for k in GROWABLE):
         return False
-    rest = [k for k in old if k not in GROWABLE]
-    return all(old[k] == new.get(k) for k in rest) and set(old) == set(new)
+
+    def rest(fields: dict[str, Any]) -> dict[str, Any]:
+        return {k: v for k, v in fields.items() if k not in GROWABLE}
+
+    return rest(old) == rest(new)
 
 
 def load_experiment(out: Path) -> Experiment | None:
