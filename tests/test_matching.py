@@ -189,6 +189,14 @@ def test_a_spurious_state_is_read_as_no_symbol():
     runs += [([[], [3], [1]], False)]
     rank(m, [task], [runs])
     assert m.best() == {0: "a", 1: "b", 2: "c"} and max(m.scores) == 1.0
+    # Out of erasure budget after two of the four sets: what was found is kept, as truncated.
+    cut = match([rebuilt], [task], max_erasures=2)
+    assert cut.labelings == [{0: "a", 1: "b", 2: "c"}, {3: "a", 1: "b", 2: "c"}]
+    assert cut.truncated and cut.erased == 1
+    # More fits than asked for: the first ones, as truncated.
+    few = match([rebuilt], [task], max_labelings=1)
+    assert few.labelings == [{0: "a", 1: "b", 2: "c"}] and few.truncated
+    assert not m.truncated
     # a labeling that fits as it is erases nothing
     plain = tree([("v0", "n1s0"), ("n1s0", "n2s1"), ("n2s1", "n3s2")], ["n3s2"])
     assert match([plain], [task]).erased == 0
@@ -271,3 +279,83 @@ def test_trajectory_agreement_equals_the_monitor_step_by_step():
             labeling.pop(states[-1]) if rng.random() < 0.5 else None
             want = _agreement_step_by_step(labeling, fsm, trajectories)
             assert trajectory_agreement(labeling, fsm, trajectories) == want, (formula, labeling)
+
+
+def _fits_by_definition(task, tree_nodes, labeling, exact):
+    """The module docstring's conditions, every node checked on a whole labeling."""
+    from gstlo_cli.ground.matching import END
+
+    for node in tree_nodes:
+        prefix = tuple(labeling[s] for s in node.path)
+        if not task.is_prefix(prefix) or (node.accepting and not task.is_word(prefix)):
+            return False
+        if node.expanded:
+            after = {labeling[s] for s in node.children} | ({END} if node.accepting else set())
+            if not after <= task.following(prefix):
+                return False
+            if exact and (not after or not task.minimal_following.get(prefix, set()) <= after):
+                return False
+    return True
+
+
+def _random_rebuilt(rng, fsm, n_states):
+    """A tree grown from task words read through a random map, sometimes disturbed."""
+    from gstlo_cli.tl.fsm import language
+
+    words = sorted(language(fsm, satisfiable_only=True))
+    symbols = sorted({x for w in words for x in w})
+    state_of = dict(zip(symbols, rng.permutation(n_states).tolist(), strict=False))
+    g = nx.DiGraph(initial="v0", accepting="vT")
+    g.add_nodes_from(["v0", "vT"])
+    frontier = set()
+    for k in range(int(rng.integers(1, 4))):
+        word = list(words[int(rng.integers(len(words)))])
+        if rng.random() < 0.3:  # a spurious state on the way, or a cut word
+            word.insert(int(rng.integers(len(word) + 1)), None)
+        cut = len(word) if rng.random() < 0.7 else int(rng.integers(1, len(word) + 1))
+        node = "v0"
+        for x in word[:cut]:
+            state = state_of[x] if x is not None else n_states - 1
+            child = next((c for c in g.successors(node) if g.nodes[c].get("state") == state), None)
+            if child is None:
+                child = f"n{g.number_of_nodes()}k{k}"
+                g.add_node(child, state=state)
+                g.add_edge(node, child)
+            node = child
+            if rng.random() < 0.15:
+                frontier.add(node)
+        if cut == len(word) and rng.random() < 0.9:
+            g.add_edge(node, "vT")
+        else:
+            frontier.add(node)
+    return g, frontier
+
+
+def test_the_search_finds_exactly_the_labelings_the_definition_fits():
+    """``match`` checks each node once, when its states are assigned; on random trees it must
+    return every injective map that fits by the definition, in the same order."""
+    import itertools
+
+    import numpy as np
+
+    from gstlo_cli.ground.matching import _task_of, _tree_view
+
+    rng = np.random.default_rng(0)
+    fitting_seen = 0
+    for formula in ("a;b;c", "(a|b);c", "a&b&c", "(a;b)|c", "a;(b|c)&d", "(a&b;c)|d"):
+        fsm = compile_fsm(formula)
+        task = _task_of(fsm)
+        symbols = tuple(sorted(task.symbols))
+        for _ in range(40):
+            g, frontier = _random_rebuilt(rng, fsm, len(symbols) + 1)
+            for exact in (True, False):
+                got = match([(g, frontier)], [fsm], exact_children=exact, erase=False)
+                nodes = _tree_view(g, frontier)
+                maps = [
+                    dict(zip(got.states, perm, strict=True))
+                    for perm in itertools.permutations(symbols, len(got.states))
+                ]
+                want = [lab for lab in maps if _fits_by_definition(task, nodes, lab, exact)]
+                assert got.labelings == want, (formula, sorted(g.edges), frontier, exact)
+                fitting_seen += bool(want)
+    assert fitting_seen > 50  # the random trees do fit, often enough to test the search

@@ -328,28 +328,40 @@ def match(
                 if s not in states:
                     states.append(s)
 
-    def ok(assign: dict[int, str]) -> bool:
-        for task, tree in zip(views, trees, strict=True):
-            for node in tree:
-                if not all(s in assign for s in node.path):
-                    continue
-                prefix = tuple(assign[s] for s in node.path)
+    # Each node is checked once, as soon as the states it reads are all assigned: its path
+    # (is it a prefix, a word when joined to vT) and, when expanded, its path and children.
+    # States are assigned in the order of ``states``, so the checks of a node fall at the
+    # position of the last of its states; a partial labeling that passed the checks before
+    # stays valid, and the search only runs the checks of the state it has just assigned.
+    order = {s: i + 1 for i, s in enumerate(states)}
+    checks: list[list[tuple[_Task, _Node, bool]]] = [[] for _ in range(len(states) + 1)]
+    for task, tree in zip(views, trees, strict=True):
+        for node in tree:
+            checks[max((order[s] for s in node.path), default=0)].append((task, node, False))
+            if node.expanded:
+                reads = (*node.path, *node.children)
+                checks[max((order[s] for s in reads), default=0)].append((task, node, True))
+
+    def ok(position: int, assign: dict[int, str]) -> bool:
+        for task, node, children in checks[position]:
+            prefix = tuple(assign[s] for s in node.path)
+            if not children:
                 if not task.is_prefix(prefix):
                     return False
                 if node.accepting and not task.is_word(prefix):
                     return False
-                if node.expanded and all(s in assign for s in node.children):
-                    after = {assign[s] for s in node.children}
-                    if node.accepting:
-                        after.add(END)
-                    if not after <= task.following(prefix):
-                        return False
-                    # Exact: at least what the task language has next, and something at all.
-                    # With every node checked so, a complete tree holds every task word.
-                    if exact_children and (
-                        not after or not task.minimal_following.get(prefix, frozenset()) <= after
-                    ):
-                        return False
+                continue
+            after = {assign[s] for s in node.children}
+            if node.accepting:
+                after.add(END)
+            if not after <= task.following(prefix):
+                return False
+            # Exact: at least what the task language has next, and something at all.
+            # With every node checked so, a complete tree holds every task word.
+            if exact_children and (
+                not after or not task.minimal_following.get(prefix, frozenset()) <= after
+            ):
+                return False
         return True
 
     found: list[dict[int, str]] = []
@@ -360,22 +372,23 @@ def match(
         if truncated:
             return
         if i == len(states):
-            if ok(assign):
-                found.append(dict(assign))
-                if len(found) >= max_labelings:
-                    truncated = True
+            found.append(dict(assign))
+            if len(found) >= max_labelings:
+                truncated = True
             return
         for symbol in symbols:
             if symbol in used:
                 continue
             assign[states[i]] = symbol
-            if ok(assign):
+            if ok(i + 1, assign):
                 used.add(symbol)
                 search(i + 1, assign, used)
                 used.discard(symbol)
             del assign[states[i]]
 
-    search(0, {}, set())
+    # A labeling is one-to-one and names every state: more states than symbols fit none.
+    if len(states) <= len(symbols) and ok(0, {}):
+        search(0, {}, set())
     return Matching(
         symbols=symbols,
         states=tuple(states),
@@ -443,39 +456,60 @@ def _match_erasing(
     Sets of ``k`` states are tried for ``k = 1, 2, ...`` (at least as many as there are states
     beyond the symbols); the first ``k`` at which some labeling fits gives every labeling that
     fits with some ``k``-set erased (the exact reading first, as ``match``).
+
+    The search stops early where the answer can no longer change: once more than
+    ``max_labelings`` fit under the exact reading, and, once more than that many fit under the
+    weaker one only, the sets left are tried under the exact reading alone (one exact fit would
+    replace every weaker one). When ``max_erasures`` sets have been tried, the labelings found
+    at that ``k`` so far are returned, marked ``truncated``; with none, nothing fits.
     """
     import itertools
 
     states, symbols = unerased.states, unerased.symbols
+    readings = (True, False) if exact_children is None else (exact_children,)
     tried = 0
     for k in range(max(1, len(states) - len(symbols)), len(states)):
-        found: list[tuple[bool, dict[int, str], bool]] = []
+        found: dict[bool, list[dict[int, str]]] = {True: [], False: []}
+        approximate = stopped = False
         for erased in itertools.combinations(states, k):
             if tried >= max_erasures:
-                return dataclasses.replace(unerased, truncated=True)
+                stopped = True
+                break
             tried += 1
             views = [erase_states(g, f, erased) for g, f in rebuilt]
-            got = match(
-                views,
-                tasks,
-                exact_children=exact_children,
-                max_labelings=max_labelings,
-                erase=False,
-            )
-            found += [(got.exact, lab, got.approximate) for lab in got.labelings]
-        if found:
-            exact = any(e for e, _, _ in found)
-            labelings = [lab for e, lab, _ in found if e == exact]
+            for reading in readings:
+                if not reading and found[True]:
+                    break  # an exact fit is known: weaker ones would be dropped
+                if not reading and len(found[False]) > max_labelings:
+                    break  # enough weaker fits: only an exact one could change the answer
+                got = match(
+                    views,
+                    tasks,
+                    exact_children=reading,
+                    max_labelings=max_labelings,
+                    erase=False,
+                )
+                approximate |= got.approximate
+                found[reading] += got.labelings
+                if got.fits:
+                    break
+            if len(found[readings[0]]) > max_labelings:
+                break  # the first reading's answer is full: nothing later can change it
+        if found[True] or found[False]:
+            exact = bool(found[True])
+            labelings = found[exact]
             return Matching(
                 symbols=symbols,
                 states=states,
                 labelings=labelings[:max_labelings],
                 complete=unerased.complete,
                 exact=exact,
-                truncated=len(labelings) > max_labelings,
-                approximate=any(a for _, _, a in found),
+                truncated=stopped or len(labelings) > max_labelings,
+                approximate=approximate,
                 erased=k,
             )
+        if stopped:
+            return dataclasses.replace(unerased, truncated=True)
     return unerased
 
 
