@@ -83,3 +83,38 @@ def test_state_dict_round_trip_and_validation():
         Trajectory(np.zeros((3, 2, 2, 3), np.uint8), np.zeros(3, np.int64), False, 0, "v0", 0, 0)
     with pytest.raises(ValueError, match="cond_index"):
         traj(3, 0, cond=5)
+
+
+def test_packed_state_keeps_every_field_through_a_checkpoint(tmp_path):
+    import torch
+
+    from gstlo_cli.learn.grounder import array_tree, tensor_tree
+
+    buf = TrajectoryBuffer(1000)
+    for e, length in enumerate([1, 4, 7, 2]):
+        t = traj(length, e, success=e % 2 == 1, node=f"n{e}", cond=-1 if e == 2 else 0)
+        t.stage_indices = np.arange(e, dtype=np.int64)
+        t.novel = e == 3
+        buf.add(t)
+    torch.save(tensor_tree(buf.state_dict()), tmp_path / "b.pt")
+    back = TrajectoryBuffer(1)
+    back.load_state_dict(array_tree(torch.load(tmp_path / "b.pt", weights_only=False)))
+    assert back.n_states == buf.n_states == 14 and back.n_added == 4
+    assert back.capacity_states == 1000
+    for a, b in zip(buf, back, strict=True):
+        assert a.to_dict().keys() == b.to_dict().keys()
+        for key, value in a.to_dict().items():
+            assert np.array_equal(value, b.to_dict()[key]), key
+        assert b.obs.base is None  # a copy: dropping it frees its memory
+    # the list of Trajectory.to_dict of older checkpoints still loads
+    old = {"capacity_states": 50, "n_added": 4, "items": [t.to_dict() for t in buf]}
+    again = TrajectoryBuffer(1)
+    again.load_state_dict(old)
+    assert [t.episode_id for t in again] == [0, 1, 2, 3] and again.n_states == 14
+    empty = TrajectoryBuffer(5)
+    empty.load_state_dict(TrajectoryBuffer(7).state_dict())
+    assert len(empty) == 0 and empty.capacity_states == 7
+    with pytest.raises(ValueError, match="inconsistent lengths"):
+        bad = buf.state_dict()
+        bad["lengths"] = bad["lengths"] + 1
+        TrajectoryBuffer(1).load_state_dict(bad)

@@ -169,17 +169,85 @@ class TrajectoryBuffer:
         return [self._items[i] for i in idx]
 
     def state_dict(self) -> dict:
-        return {
+        """The buffer as a few flat arrays (``PACKED``): every trajectory's observations in one
+        uint8 array, its actions in another, one entry per trajectory for the rest.
+
+        A checkpoint of a 1 M-step Letter run holds some 11,000 trajectories; saved as one
+        dict of small arrays each, ``torch.save`` took 3.1 s of its 200 MB (every 50 k steps).
+        """
+        items = list(self._items)
+        head = {
+            "format": PACKED,
             "capacity_states": self.capacity_states,
             "n_added": self.n_added,
-            "items": [t.to_dict() for t in self._items],
+            "n": len(items),
+        }
+        if not items:
+            return head
+        return {
+            **head,
+            "lengths": np.array([len(t) for t in items], dtype=np.int64),
+            "obs": np.concatenate([t.obs for t in items]),
+            "actions": np.concatenate([t.actions for t in items]).astype(np.int64),
+            "success": np.array([t.success for t in items], dtype=bool),
+            "task": np.array([t.task for t in items], dtype=np.int64),
+            "node": [str(t.node) for t in items],
+            "cond_index": np.array([t.cond_index for t in items], dtype=np.int64),
+            "episode_id": np.array([t.episode_id for t in items], dtype=np.int64),
+            "stage_lengths": np.array([len(t.stage_indices) for t in items], dtype=np.int64),
+            "stage_indices": np.concatenate([t.stage_indices for t in items]).astype(np.int64),
+            "novel": np.array([t.novel for t in items], dtype=bool),
         }
 
     def load_state_dict(self, state: dict) -> None:
+        """Restore ``state_dict``'s output, or the list of ``Trajectory.to_dict`` of
+        checkpoints written before the packed format (``"items"``)."""
         self.capacity_states = int(state["capacity_states"])
         self.n_added = int(state["n_added"])
-        self._items = deque(Trajectory.from_dict(d) for d in state["items"])
+        if "items" in state:
+            self._items = deque(Trajectory.from_dict(d) for d in state["items"])
+        elif state.get("format") == PACKED:
+            self._items = deque(_unpack(state))
+        else:
+            raise ValueError(f"TrajectoryBuffer: unknown state format {state.get('format')!r}")
         self._n_states = sum(len(t) for t in self._items)
+
+
+PACKED = "packed/1"
+"""``TrajectoryBuffer.state_dict``'s layout."""
+
+
+def _unpack(state: dict) -> list[Trajectory]:
+    n = int(state["n"])
+    if n == 0:
+        return []
+    lengths = np.asarray(state["lengths"], dtype=np.int64)
+    stage_lengths = np.asarray(state["stage_lengths"], dtype=np.int64)
+    obs = np.asarray(state["obs"], dtype=np.uint8)
+    actions = np.asarray(state["actions"], dtype=np.int64)
+    stages = np.asarray(state["stage_indices"], dtype=np.int64)
+    o_end = np.cumsum(lengths)
+    a_end = np.cumsum(lengths - 1)
+    s_end = np.cumsum(stage_lengths)
+    if len(lengths) != n or o_end[-1] != len(obs) or a_end[-1] != len(actions):
+        raise ValueError("TrajectoryBuffer: packed state with inconsistent lengths")
+    out = []
+    for i in range(n):
+        # copies, so that dropping old trajectories frees their memory
+        out.append(
+            Trajectory(
+                obs=obs[o_end[i] - lengths[i] : o_end[i]].copy(),
+                actions=actions[a_end[i] - lengths[i] + 1 : a_end[i]].copy(),
+                success=bool(state["success"][i]),
+                task=int(state["task"][i]),
+                node=str(state["node"][i]),
+                cond_index=int(state["cond_index"][i]),
+                episode_id=int(state["episode_id"][i]),
+                stage_indices=stages[s_end[i] - stage_lengths[i] : s_end[i]].copy(),
+                novel=bool(state["novel"][i]),
+            )
+        )
+    return out
 
 
 def choose(items: list, n: int, rng: np.random.Generator) -> list:
