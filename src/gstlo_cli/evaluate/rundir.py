@@ -7,25 +7,39 @@ code from a run: configs are TOML/JSON, checkpoints load with ``torch.load(weigh
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 
 class RunDirError(ValueError):
     """A run directory that is missing, damaged, or not a gstlo run."""
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
+@contextlib.contextmanager
+def _atomic_file(path: Path) -> Iterator[BinaryIO]:
+    """A file opened for writing under a temporary name, renamed to ``path`` once it is
+    written and synced; removed, and ``path`` left as it was, if writing fails."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
+    try:
+        with open(tmp, "wb") as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     tmp.replace(path)
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    with _atomic_file(path) as f:
+        f.write(data)
 
 
 def atomic_write_text(path: Path, text: str) -> None:
@@ -51,13 +65,12 @@ def _jsonable(value: Any) -> Any:
 
 
 def atomic_torch_save(path: Path, state: Any) -> None:
-    import io
-
+    """``torch.save`` straight into the temporary file: a checkpoint with MiniHack's buffers
+    holds up to 4 GiB of images, and a copy in memory first would double that."""
     import torch
 
-    buffer = io.BytesIO()
-    torch.save(state, buffer)
-    atomic_write_bytes(path, buffer.getvalue())
+    with _atomic_file(path) as f:
+        torch.save(state, f)
 
 
 def append_jsonl(path: Path, record: dict[str, Any]) -> None:
