@@ -549,3 +549,33 @@ def test_a_closed_tree_that_fits_no_labeling_is_grown_again():
     _close_as(g, [0], leaf=False)
     g.run(1500)
     assert g.restarts == 1 and g.env_steps >= 1500
+
+
+def test_pending_candidates_are_embedded_once_and_stay_aligned():
+    """``_add_pending`` checks a new candidate against the pending ones with the embeddings it
+    is handed (computed once per period) and appends the new one's row: a state seen again
+    gets its old index, and the embeddings stay those of the pending candidates, in order."""
+    from gstlo_cli.learn.buffers import Trajectory
+    from gstlo_cli.learn.representation import RepresentationConfig
+
+    torch.set_num_threads(1)
+    g = make_grounder(representation=RepresentationConfig(kind="pixels"), similarity=0.9999)
+    env = g.envs[0]
+
+    def view(*cells):
+        out = []
+        for cell in cells:
+            env.pos[0] = cell
+            out.append(env._obs()[0])
+        return np.stack(out)
+
+    trajs = [Trajectory(view((0, 1), (1, 1), (2, 2)), np.zeros(2, np.int64), True, 0, "v0", 0, 0)]
+    table, src, ids = g._table(trajs)
+    rows = list(ids[0])  # the three cells, in time order
+    held = [np.zeros((0, table.shape[1]), dtype=np.float32)]
+    found = [g._add_pending(0, "v0", table, src, int(r), held) for r in rows + rows[:2]]
+    assert found == [0, 1, 2, 0, 1]
+    pending = g._pending[0]
+    assert len(pending) == 3 and held[0].shape[0] == 3
+    again = g.representation.embed(np.stack([p.obs for p in pending]))
+    assert np.allclose(held[0], again, atol=1e-5)

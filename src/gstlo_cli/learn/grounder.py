@@ -784,7 +784,15 @@ class Grounder:
                     table[in_pos], values[in_pos], icfg.kappa, cfg.similarity, exclude=exclude
                 )
             ]
-            found = [self._add_pending(k, node, table, table_src, int(r)) for r in chosen]
+            pending = self._pending[k]
+            # The pending candidates' embeddings, once per period (not once per new candidate:
+            # a MiniHack period found hundreds, each re-embedding every 160 x 160 image held).
+            held = [
+                self.representation.embed(np.stack([p.obs for p in pending]))
+                if pending
+                else np.zeros((0, table.shape[1]), dtype=np.float32)
+            ]
+            found = [self._add_pending(k, node, table, table_src, int(r), held) for r in chosen]
             if fsm.record_discovery(found):
                 self._event(k, "discovered", node=node, candidates=found)
         if fsm.working_node is None:
@@ -934,9 +942,18 @@ class Grounder:
         return table, src, ids
 
     def _add_pending(
-        self, k: int, node: str, table: np.ndarray, src: list[tuple[int, int]], row: int
+        self,
+        k: int,
+        node: str,
+        table: np.ndarray,
+        src: list[tuple[int, int]],
+        row: int,
+        held: list[np.ndarray],
     ) -> int:
         """Index of a candidate among the working node's pending candidates (added if new).
+
+        ``held[0]``: the embeddings of the pending candidates (rows in their order); a new
+        candidate's row of ``table`` is appended to it.
 
         Decision: candidates join ``S_I`` only when the node is expanded and they are chosen
         as its next states (``_commit``), so spurious early candidates never take an FF head.
@@ -944,10 +961,11 @@ class Grounder:
         pending = self._pending[k]
         z = table[row]
         if pending:
-            sims = self.representation.embed(np.stack([p.obs for p in pending])) @ z
+            sims = held[0] @ z
             best = int(np.argmax(sims))
             if sims[best] >= self.config.similarity:
                 return best
+        held[0] = np.concatenate([held[0], z[None].astype(np.float32)])
         j, local = src[row]
         traj = self._table_trajs[j]
         t = traj.cond_index + local
