@@ -9,6 +9,8 @@ on another part being finished.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pytest
 import torch
@@ -171,6 +173,15 @@ def make_grounder(task="a;b", seed=0, scramble=False, observer=None, **cfg) -> G
     if scramble:
         env = ScrambleLabels(env)
     return Grounder(env, [task], small_config(**cfg), seed=seed, observer=observer)
+
+
+def cell_views(env, *cells) -> np.ndarray:
+    """Observations of environment 0 of ``env`` with the agent on each of ``cells`` in turn."""
+    out = []
+    for cell in cells:
+        env.pos[0] = cell
+        out.append(env._obs()[0])
+    return np.stack(out)
 
 
 def small_ppo(cfg: LearnerConfig) -> LearnerConfig:
@@ -345,12 +356,7 @@ def test_borrowed_negatives_pass_the_path_in_order():
     g = make_grounder(representation=RepresentationConfig(kind="pixels"), similarity=0.9999)
     env = g.envs[0]
 
-    def view(*cells):
-        out = []
-        for cell in cells:
-            env.pos[0] = cell
-            out.append(env._obs()[0])
-        return np.stack(out)
+    view = functools.partial(cell_views, env)
 
     P, Q, x, y, z = (1, 1), (3, 3), (0, 2), (4, 4), (2, 1)
     for i, obs in enumerate(view(P, Q)):
@@ -401,12 +407,7 @@ def test_borrowed_positives_train_l_omega_at_the_working_node():
         )
         env = g.envs[0]
 
-        def view(*cells, env=env):
-            out = []
-            for cell in cells:
-                env.pos[0] = cell
-                out.append(env._obs()[0])
-            return np.stack(out)
+        view = functools.partial(cell_views, env)
 
         P, x, y, z = (1, 1), (0, 2), (4, 4), (2, 1)
         g.S_I.append(ImportantState(0, view(P)[0], 0, 0, 0, "v0", 0))
@@ -562,12 +563,7 @@ def test_pending_candidates_are_embedded_once_and_stay_aligned():
     g = make_grounder(representation=RepresentationConfig(kind="pixels"), similarity=0.9999)
     env = g.envs[0]
 
-    def view(*cells):
-        out = []
-        for cell in cells:
-            env.pos[0] = cell
-            out.append(env._obs()[0])
-        return np.stack(out)
+    view = functools.partial(cell_views, env)
 
     trajs = [Trajectory(view((0, 1), (1, 1), (2, 2)), np.zeros(2, np.int64), True, 0, "v0", 0, 0)]
     table, src, ids = g._table(trajs)
