@@ -789,7 +789,7 @@ class Grounder:
             # a MiniHack period found hundreds, each re-embedding every 160 x 160 image held).
             held = [
                 self.representation.embed(np.stack([p.obs for p in pending]))
-                if pending
+                if pending and len(chosen)
                 else np.zeros((0, table.shape[1]), dtype=np.float32)
             ]
             found = [self._add_pending(k, node, table, table_src, int(r), held) for r in chosen]
