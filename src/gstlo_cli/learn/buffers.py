@@ -231,23 +231,19 @@ def _unpack(state: dict) -> list[Trajectory]:
     s_end = np.cumsum(stage_lengths)
     if len(lengths) != n or o_end[-1] != len(obs) or a_end[-1] != len(actions):
         raise ValueError("TrajectoryBuffer: packed state with inconsistent lengths")
-    out = []
-    for i in range(n):
-        # copies, so that dropping old trajectories frees their memory
-        out.append(
-            Trajectory(
-                obs=obs[o_end[i] - lengths[i] : o_end[i]].copy(),
-                actions=actions[a_end[i] - lengths[i] + 1 : a_end[i]].copy(),
-                success=bool(state["success"][i]),
-                task=int(state["task"][i]),
-                node=str(state["node"][i]),
-                cond_index=int(state["cond_index"][i]),
-                episode_id=int(state["episode_id"][i]),
-                stage_indices=stages[s_end[i] - stage_lengths[i] : s_end[i]].copy(),
-                novel=bool(state["novel"][i]),
-            )
+    per_item = ("success", "task", "node", "cond_index", "episode_id", "novel")
+    return [
+        Trajectory.from_dict(
+            {
+                # copies, so that dropping old trajectories frees their memory
+                "obs": obs[o_end[i] - lengths[i] : o_end[i]].copy(),
+                "actions": actions[a_end[i] - lengths[i] + 1 : a_end[i]].copy(),
+                "stage_indices": stages[s_end[i] - stage_lengths[i] : s_end[i]].copy(),
+                **{key: state[key][i] for key in per_item},
+            }
         )
-    return out
+        for i in range(n)
+    ]
 
 
 def choose(items: list, n: int, rng: np.random.Generator) -> list:
