@@ -29,6 +29,7 @@ from gstlo_cli.learn.representation import RepresentationConfig
 
 Exploration = Literal["ppo", "random"]
 Guidance = Literal["ff", "none", "options"]
+FullyDiscovered = Literal["candidates", "next_states"]
 
 
 class ConfigError(ValueError):
@@ -150,6 +151,19 @@ class LearnerConfig(ConfigFile):
     rounds_without_discovery: int = 20
     """K: conditioned trajectories at the working node without a new next state before it is
     fully discovered (Section IV-B: "collecting K more trajectories ...")."""
+    fully_discovered: FullyDiscovered = "candidates"
+    """What the K trajectories of ``rounds_without_discovery`` must not change. The paper: a
+    node is fully discovered when K more conditioned trajectories "cannot make the agent
+    discover more important states next to v_w". "candidates": no new candidate (a state with
+    importance >= kappa not yet held for the node) in K trajectories. "next_states": the next
+    states chosen among the candidates (``importance.next_states``, recomputed every training
+    period once the node has min_positive_per_node positives) stayed the same for K
+    trajectories; a node other than v0 whose choice named none for max_stale_trajectories
+    trajectories is given up on. Candidates that trickle in without changing the choice then
+    stop holding a node open: in the 6 runs of seed 4 of the 9 x 9 / 7-letter protocol, 35 % of
+    the 6 M environment steps went to nodes that were given up on in the end, one of them for
+    330 k steps while a new candidate came every 7 to 27 k steps. With many candidates (MiniHack
+    has hundreds at v0) the cover search of every period is costly."""
     similarity: float = 0.9
     """kappa of eq. 7 and of pre_FR: cosine similarity of f_theta at which two states are one."""
     pre_fr: bool = True
@@ -266,6 +280,7 @@ class LearnerConfig(ConfigFile):
             raise ConfigError("max_important_states", "must be >= 1 or none")
         _choice(self, "", "exploration", ("ppo", "random"))
         _choice(self, "", "guidance", ("ff", "none", "options"))
+        _choice(self, "", "fully_discovered", ("candidates", "next_states"))
         r = self.representation
         _choice(r, "representation.", "kind", ("infonce", "pixels"))
         _choice(r, "representation.", "positive_pairs", ("augment", "temporal", "static_swap"))

@@ -798,51 +798,48 @@ class Grounder:
         if fsm.working_node is None:
             return
         # Expansion (lines 30-35).
-        if fsm.stale and positives >= cfg.min_positive_per_node:
-            cand = fsm.discovered.get(node, [])
+        cand = fsm.discovered.get(node, [])
+        can_choose = bool(cand) and depth < self.max_depth
+        by_choice = cfg.fully_discovered == "next_states"
+        decision = None
+        if by_choice and can_choose and positives >= cfg.min_positive_per_node:
+            decision = self._decide(k, node, cand, pos_all, depth, start, known)
+            chosen = [cand[j] for j in decision.next]
+            if fsm.record_decision(chosen):
+                self._event(k, "next_states", node=node, candidates=chosen)
+        full = fsm.since_change >= fsm.K if by_choice else fsm.stale
+        if full and positives >= cfg.min_positive_per_node and can_choose:
+            if decision is None:
+                decision = self._decide(k, node, cand, pos_all, depth, start, known)
             pending = self._pending[k]
-            if cand and depth < self.max_depth:
-                cand_emb = self.representation.embed(np.stack([pending[j].obs for j in cand]))
-                cuts = [
-                    self.representation.embed_unique(t.obs[t.cond_index :])
-                    for t in choose(pos_all, 4 * icfg.max_trajectories, self.rng)
-                ]
-                longer = [w - depth - 1 for w in self.word_lengths[k] if w > depth + 1]
-                decision = next_states(
-                    cand_emb,
-                    cuts,
-                    cfg.similarity,
-                    icfg,
-                    completing_allowed=(depth + 1) in self.word_lengths[k],
-                    continuing_allowed=bool(longer),
-                    cover_size=self.branching[k].get(depth, 1),
-                    start=start,
-                    rest=min(longer, default=1),
-                    branchings=[n for n, _ in self.shapes[k].get(depth, [])],
-                    known=len(known or []),
+            children = [self._commit(k, pending[cand[j]]) for j in decision.next]
+            children = fsm.new_child_states(node, [c for c in children if c is not None])
+            if children:
+                fsm.discovered[node] = list(children)
+                names = fsm.expand(children, self.rng)
+                self._event(
+                    k,
+                    "expanded",
+                    node=node,
+                    children=names,
+                    states=children,
+                    coverage=decision.coverage,
+                    completing=decision.completing,
                 )
-                children = [self._commit(k, pending[cand[j]]) for j in decision.next]
-                children = fsm.new_child_states(node, [c for c in children if c is not None])
-                if children:
-                    fsm.discovered[node] = list(children)
-                    names = fsm.expand(children, self.rng)
-                    self._event(
-                        k,
-                        "expanded",
-                        node=node,
-                        children=names,
-                        states=children,
-                        coverage=decision.coverage,
-                        completing=decision.completing,
-                    )
-                    self._new_working_node(k)
-                    return
-        evidence = (
-            node != "v0"
-            and fsm.stale
-            and positives >= cfg.min_positive_per_node
-            and bool(fsm.discovered.get(node))
-        )
+                self._new_working_node(k)
+                return
+        if by_choice:
+            # No next state chosen among the candidates for max_stale_trajectories trajectories.
+            evidence = node != "v0" and decision is not None and not decision.next
+            quiet = fsm.since_change
+        else:
+            evidence = (
+                node != "v0"
+                and fsm.stale
+                and positives >= cfg.min_positive_per_node
+                and bool(fsm.discovered.get(node))
+            )
+            quiet = fsm.since_discovery
         # A reopened node whose runs almost never avoid its known children (every word after
         # it may need one of them later) is given up on as soon as a stale node would be.
         unrewarding = (
@@ -852,7 +849,7 @@ class Grounder:
         )
         if (
             fsm.conditioned_count >= cfg.max_node_trajectories
-            or (evidence and fsm.since_discovery >= cfg.max_stale_trajectories)
+            or (evidence and quiet >= cfg.max_stale_trajectories)
             or unrewarding
         ):
             self._event(
@@ -865,6 +862,41 @@ class Grounder:
             )
             fsm.close_dead_end(self.rng)
             self._new_working_node(k)
+
+    def _decide(
+        self,
+        k: int,
+        node: str,
+        cand: list[int],
+        pos_all: list[Trajectory],
+        depth: int,
+        start: np.ndarray | None,
+        known: list[int] | None,
+    ) -> Any:
+        """``importance.next_states`` over the working node's candidates ``cand`` (numbers of
+        its pending candidates) and its positives ``pos_all``; ``decision.next`` indexes
+        ``cand``."""
+        icfg = self.config.importance
+        pending = self._pending[k]
+        cand_emb = self.representation.embed(np.stack([pending[j].obs for j in cand]))
+        cuts = [
+            self.representation.embed_unique(t.obs[t.cond_index :])
+            for t in choose(pos_all, 4 * icfg.max_trajectories, self.rng)
+        ]
+        longer = [w - depth - 1 for w in self.word_lengths[k] if w > depth + 1]
+        return next_states(
+            cand_emb,
+            cuts,
+            self.config.similarity,
+            icfg,
+            completing_allowed=(depth + 1) in self.word_lengths[k],
+            continuing_allowed=bool(longer),
+            cover_size=self.branching[k].get(depth, 1),
+            start=start,
+            rest=min(longer, default=1),
+            branchings=[n for n, _ in self.shapes[k].get(depth, [])],
+            known=len(known or []),
+        )
 
     def _borrowed(self, k: int, node: str, buffer: TrajectoryBuffer) -> list[Trajectory]:
         """Trajectories of task ``k`` stored in ``buffer`` (``B_P`` or ``B_N``) but not collected

@@ -28,6 +28,7 @@ Node names are ``n1, n2, ...`` in creation order, so a run with one seed names t
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from typing import Any
 
 import networkx as nx
@@ -58,6 +59,11 @@ class RebuiltFSM:
         """Conditioned trajectories collected at the working node since its last discovery."""
         self.conditioned_count = 0
         """Conditioned trajectories collected at the working node in all."""
+        self.since_change = 0
+        """Conditioned trajectories collected at the working node since its chosen next states
+        last changed (``record_decision``; ``LearnerConfig.fully_discovered = "next_states"``)."""
+        self.decision: tuple[int, ...] = ()
+        """The working node's next states as last chosen (candidate numbers, sorted)."""
         self.dead_ends: list[str] = []
         self.reopened: dict[str, list[int]] = {}
         """Nodes put back into the frontier (``reopen``) -> their children's states then."""
@@ -156,6 +162,7 @@ class RebuiltFSM:
     def record_trajectories(self, n: int) -> None:
         """``n`` more trajectories conditioned on the working node were collected."""
         self.since_discovery += int(n)
+        self.since_change += int(n)
         self.conditioned_count += int(n)
 
     def record_discovery(self, states: list[int]) -> bool:
@@ -168,6 +175,16 @@ class RebuiltFSM:
         if new:
             self.since_discovery = 0
         return bool(new)
+
+    def record_decision(self, chosen: Sequence[int]) -> bool:
+        """Note the next states chosen for the working node now; True if the choice changed
+        (``since_change`` starts again)."""
+        key = tuple(sorted(int(c) for c in chosen))
+        if key == self.decision:
+            return False
+        self.decision = key
+        self.since_change = 0
+        return True
 
     @property
     def stale(self) -> bool:
@@ -226,6 +243,8 @@ class RebuiltFSM:
     def _choose_working(self, rng: np.random.Generator) -> None:
         self.since_discovery = 0
         self.conditioned_count = 0
+        self.since_change = 0
+        self.decision = ()
         if self.frontier:
             self.working_node = self.frontier[int(rng.integers(0, len(self.frontier)))]
         else:
@@ -243,6 +262,8 @@ class RebuiltFSM:
             "discovered": {k: list(v) for k, v in self.discovered.items()},
             "since_discovery": self.since_discovery,
             "conditioned_count": self.conditioned_count,
+            "since_change": self.since_change,
+            "decision": list(self.decision),
             "dead_ends": list(self.dead_ends),
             "reopened": {k: list(v) for k, v in self.reopened.items()},
             "next_id": self._next_id,
@@ -257,6 +278,9 @@ class RebuiltFSM:
         out.discovered = {k: [int(x) for x in v] for k, v in data["discovered"].items()}
         out.since_discovery = int(data["since_discovery"])
         out.conditioned_count = int(data["conditioned_count"])
+        # Checkpoints written before the "next_states" rule lack these two.
+        out.since_change = int(data.get("since_change", out.conditioned_count))
+        out.decision = tuple(int(x) for x in data.get("decision", ()))
         out.dead_ends = list(data["dead_ends"])
         out.reopened = {k: [int(x) for x in v] for k, v in data.get("reopened", {}).items()}
         out._next_id = int(data["next_id"])
