@@ -283,6 +283,8 @@ def test_config_round_trip_and_errors(tmp_path):
         LearnerConfig.from_dict({"importance": {"kapa": 0.5}})
     with pytest.raises(ConfigError, match="'exploration'"):
         LearnerConfig.from_dict({"exploration": "greedy"})
+    with pytest.raises(ConfigError, match="'fully_discovered'.*'candidates', 'next_states'"):
+        LearnerConfig.from_dict({"fully_discovered": "choice"})
     with pytest.raises(ConfigError, match="'train_every'.*integer"):
         LearnerConfig.from_dict({"train_every": "5"})
 
@@ -575,3 +577,68 @@ def test_pending_candidates_are_embedded_once_and_stay_aligned():
     assert len(pending) == 3 and held[0].shape[0] == 3
     again = g.representation.embed(np.stack([p.obs for p in pending]))
     assert np.allclose(held[0], again, atol=1e-5)
+
+
+@pytest.mark.parametrize("rule", ["candidates", "next_states"])
+def test_fully_discovered_by_next_states_ignores_candidates_that_change_nothing(rule):
+    """v0 of a;b: every stored success passes a on its way to b. A new candidate (a cell no
+    run passes) comes with every K-th of a trajectory. With ``fully_discovered =
+    "candidates"`` each one holds v0 open; with "next_states" v0 is expanded into a once the
+    choice {a} has stood for K trajectories. Below v0, a choice that names no state for
+    max_stale_trajectories trajectories gives the node up although candidates keep coming."""
+    from gstlo_cli.learn.buffers import Trajectory
+    from gstlo_cli.learn.grounder import ImportantState
+    from gstlo_cli.learn.representation import RepresentationConfig
+
+    torch.set_num_threads(1)
+    g = make_grounder(
+        representation=RepresentationConfig(kind="pixels"),
+        similarity=0.9999,
+        fully_discovered=rule,
+        rounds_without_discovery=3,
+        min_positive_per_node=1,
+        max_stale_trajectories=4,
+    )
+    env = g.envs[0]
+    fsm = g.rebuilt[0]
+    route = [(1, 1), (0, 1), (0, 0), (1, 0), (2, 0), (2, 1), (2, 2), (2, 3)]  # a, then b
+    off_route = [(4, 4), (3, 4), (4, 3), (4, 2), (3, 3), (4, 1), (1, 4), (0, 4), (3, 0), (1, 2)]
+    views = cell_views(env, *route)
+    for i in range(6):
+        g.positive.add(Trajectory(views, np.zeros(len(route) - 1, np.int64), True, 0, "v0", 0, i))
+    g._node_stats[0]["positives"] = 6
+    trickle = iter(off_route)
+
+    def new_candidate(node: str, cell=None) -> None:
+        """A pending candidate appears at ``node`` as a period of eq. 5 would add it."""
+        obs = cell_views(env, cell or next(trickle))[0]
+        g._pending[0].append(ImportantState(-1, obs, 0, 0, 0, node, g.env_steps))
+        assert fsm.record_discovery([len(g._pending[0]) - 1])
+
+    new_candidate("v0", route[2])  # a
+    new_candidate("v0")
+    g._discover(0)  # no failures stored: eq. 5 is not trained, the choice is made
+    for _ in range(3):
+        assert fsm.working_node == "v0" and not g.S_I
+        fsm.record_trajectories(1)
+        new_candidate("v0")
+        g._discover(0)
+    if rule == "candidates":
+        assert fsm.working_node == "v0" and not g.S_I and not fsm.stale
+        return
+    ((child, state),) = [(n, fsm.graph.nodes[n]["state"]) for n in fsm.children("v0")]
+    assert g.S_I[state].obs.tobytes() == views[2].tobytes()
+    assert [e["candidates"] for e in g.log if e["event"] == "next_states"] == [[0]]
+    # Below v0: runs that end where they reach a, candidates no run passes.
+    assert fsm.working_node == child
+    for i in range(6):
+        g.positive.add(Trajectory(views, np.zeros(len(route) - 1, np.int64), True, 0, child, 2, i))
+    g._node_stats[0]["positives"] = 6
+    new_candidate(child)
+    for n in range(4):
+        g._discover(0)
+        assert fsm.working_node == child, n
+        fsm.record_trajectories(1)
+        new_candidate(child)
+    g._discover(0)
+    assert fsm.dead_ends == [child] and fsm.done

@@ -162,3 +162,25 @@ def test_siblings_carry_distinct_important_states():
     assert sorted(r.graph.nodes[c]["state"] for c in r.children("v0")) == [0, 1, 2]
     # A reopened node keeps its children: only states it has no child for are new.
     assert r.new_child_states("v0", [2, 3, 0, 3]) == [3]
+
+
+def test_a_changed_choice_of_next_states_starts_the_count_again():
+    r = RebuiltFSM(3)
+    r.record_trajectories(2)
+    assert r.since_change == 2
+    assert not r.record_decision([])  # no choice before and none now
+    assert r.record_decision([5, 2]) and r.decision == (2, 5) and r.since_change == 0
+    r.record_trajectories(3)
+    assert not r.record_decision([2, 5]) and r.since_change == 3
+    assert r.record_decision([2]) and r.since_change == 0
+    back = RebuiltFSM.from_json(json.loads(json.dumps(r.to_json())))
+    assert back.decision == (2,) and back.since_change == 0
+    # a new working node starts with no choice
+    r.expand([7], np.random.default_rng(0))
+    assert r.decision == () and r.since_change == 0
+    # runs saved before the rule: the count is the node's conditioned trajectories
+    r.record_trajectories(4)
+    old = r.to_json()
+    del old["since_change"], old["decision"]
+    back = RebuiltFSM.from_json(old)
+    assert back.since_change == 4 and back.decision == ()
