@@ -233,6 +233,21 @@ def test_covers_match_brute_force():
         got = _covers(hits, k, 0.6)
         assert [s for s, _ in got] == [s for s, _ in want]
         np.testing.assert_allclose([c for _, c in got], [c for _, c in want])
+    # Sparse and dense columns, coverages with and without a cover: the pruned walk returns
+    # exactly what checking every subset does, in the same order.
+    for trial in range(40):
+        n_c = int(rng.integers(1, 13))
+        hits = rng.random((int(rng.integers(1, 60)), n_c)) < rng.choice([0.05, 0.2, 0.5])
+        coverage = float(rng.choice([0.3, 0.6, 0.9, 1.0]))
+        for k in range(1, min(n_c, 5) + 1):
+            want = [
+                (s, float(hits[:, list(s)].any(axis=1).mean()))
+                for s in itertools.combinations(range(n_c), k)
+                if hits[:, list(s)].any(axis=1).sum() >= coverage * len(hits)
+            ]
+            got = _covers(hits, k, coverage)
+            assert [s for s, _ in got] == [s for s, _ in want], (trial, k)
+            np.testing.assert_allclose([c for _, c in got], [c for _, c in want])
 
 
 def test_a_cover_may_be_as_large_as_the_task_branching():

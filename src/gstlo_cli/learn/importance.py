@@ -103,7 +103,6 @@ Decisions (the paper is silent or the probe of DESIGN.md section 5 showed a need
 
 from __future__ import annotations
 
-import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -586,20 +585,46 @@ def _covers(hits: np.ndarray, k: int, coverage: float) -> list[tuple[tuple[int, 
 
     The runs a candidate reaches are one Python int used as a bit set, so a union is ``|`` and
     its size ``int.bit_count``: the large branchings of ``v0`` (6 next symbols, 20 candidates
-    give 38,760 sets) stay cheap.
+    give 38,760 sets) stay cheap. The subsets are walked in combinations order, and a partial
+    one is dropped (with every subset that extends it) when its union and the largest columns
+    that could still join it together cannot reach the coverage: the answer is the same as
+    checking every subset, but where no cover exists (a MiniHack ``v0`` had 871 candidates,
+    each reaching few runs) little is walked. Before, 50 such candidates and sizes up to 6
+    took 58 s in this function.
     """
     n_t, n_c = hits.shape
+    if k < 1 or k > n_c:
+        return []
     weights = 1 << np.arange(n_t, dtype=object)
     cols = [int(weights[hits[:, j]].sum()) for j in range(n_c)]
+    sizes = [c.bit_count() for c in cols]
     need = coverage * n_t
-    out = []
-    for s in itertools.combinations(range(n_c), k):
-        u = 0
-        for j in s:
-            u |= cols[j]
-        c = u.bit_count()
-        if c >= need:
-            out.append((s, c / n_t))
+    # best[j][r]: the sum of the r largest column sizes among columns j, j + 1, ... (r <= k)
+    best = [[0] * (k + 1) for _ in range(n_c + 1)]
+    top: list[int] = []
+    for j in range(n_c - 1, -1, -1):
+        top = sorted([*top, sizes[j]], reverse=True)[:k]
+        row = best[j]
+        for r in range(1, k + 1):
+            row[r] = row[r - 1] + (top[r - 1] if r <= len(top) else 0)
+    out: list[tuple[tuple[int, ...], float]] = []
+    chosen: list[int] = []
+
+    def walk(first: int, union: int) -> None:
+        left = k - len(chosen)
+        if left == 0:
+            c = union.bit_count()
+            if c >= need:
+                out.append((tuple(chosen), c / n_t))
+            return
+        for j in range(first, n_c - left + 1):
+            if union.bit_count() + best[j][left] < need:
+                return  # later columns are a subset of these: none can do better
+            chosen.append(j)
+            walk(j + 1, union | cols[j])
+            chosen.pop()
+
+    walk(0, 0)
     return out
 
 
