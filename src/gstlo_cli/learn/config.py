@@ -162,8 +162,11 @@ class LearnerConfig(ConfigFile):
     trajectories is given up on. Candidates that trickle in without changing the choice then
     stop holding a node open: in the 6 runs of seed 4 of the 9 x 9 / 7-letter protocol, 35 % of
     the 6 M environment steps went to nodes that were given up on in the end, one of them for
-    330 k steps while a new candidate came every 7 to 27 k steps. With many candidates (MiniHack
-    has hundreds at v0) the cover search of every period is costly."""
+    330 k steps while a new candidate came every 7 to 27 k steps. Off by default: on the 12
+    cells of seeds 3 and 4 of that protocol side by side it gave 0.61 against 0.70 (mean
+    difference -0.10, 95 % bootstrap interval -0.21 to +0.04; 2 higher, 3 equal, 7 lower) with
+    fewer important states (105 against 128). On MiniHack the choice of a period costs about
+    25 s (embedding the cut positives; docs/benchmarks.md)."""
     similarity: float = 0.9
     """kappa of eq. 7 and of pre_FR: cosine similarity of f_theta at which two states are one."""
     pre_fr: bool = True
