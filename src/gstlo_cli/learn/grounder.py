@@ -115,6 +115,7 @@ from gstlo_cli.learn.buffers import (
 from gstlo_cli.learn.config import LearnerConfig
 from gstlo_cli.learn.importance import (
     Importance,
+    NextDecision,
     lift,
     next_states,
     peaks,
@@ -872,7 +873,7 @@ class Grounder:
         depth: int,
         start: np.ndarray | None,
         known: list[int] | None,
-    ) -> Any:
+    ) -> NextDecision:
         """``importance.next_states`` over the working node's candidates ``cand`` (numbers of
         its pending candidates) and its positives ``pos_all``; ``decision.next`` indexes
         ``cand``."""

@@ -619,7 +619,7 @@ def _covers(hits: np.ndarray, k: int, coverage: float) -> list[tuple[tuple[int, 
             return
         for j in range(first, n_c - left + 1):
             if union.bit_count() + best[j][left] < need:
-                return  # later columns are a subset of these: none can do better
+                return  # best[j'] <= best[j] for every later j': they fall short too
             chosen.append(j)
             walk(j + 1, union | cols[j])
             chosen.pop()
