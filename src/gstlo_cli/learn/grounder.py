@@ -835,10 +835,7 @@ class Grounder:
             quiet = fsm.since_change
         else:
             evidence = (
-                node != "v0"
-                and fsm.stale
-                and positives >= cfg.min_positive_per_node
-                and bool(fsm.discovered.get(node))
+                node != "v0" and fsm.stale and positives >= cfg.min_positive_per_node and bool(cand)
             )
             quiet = fsm.since_discovery
         # A reopened node whose runs almost never avoid its known children (every word after
@@ -858,7 +855,7 @@ class Grounder:
                 "dead_end",
                 node=node,
                 positives=positives,
-                candidates=len(fsm.discovered.get(node, [])),
+                candidates=len(cand),
                 stale=fsm.stale,
             )
             fsm.close_dead_end(self.rng)
