@@ -285,6 +285,8 @@ def test_config_round_trip_and_errors(tmp_path):
         LearnerConfig.from_dict({"exploration": "greedy"})
     with pytest.raises(ConfigError, match="'fully_discovered'.*'candidates', 'next_states'"):
         LearnerConfig.from_dict({"fully_discovered": "choice"})
+    with pytest.raises(ConfigError, match="'node_turn_steps'.*>= 0"):
+        LearnerConfig.from_dict({"node_turn_steps": -1})
     with pytest.raises(ConfigError, match="'train_every'.*integer"):
         LearnerConfig.from_dict({"train_every": "5"})
 
@@ -642,3 +644,51 @@ def test_fully_discovered_by_next_states_ignores_candidates_that_change_nothing(
         new_candidate(child)
     g._discover(0)
     assert fsm.dead_ends == [child] and fsm.done
+
+
+def test_a_node_that_held_its_turn_is_deferred_and_keeps_its_counts():
+    """``node_turn_steps``: a working node that has held the budget for that many environment
+    steps goes back into the frontier unclosed and another node works; when it is drawn again
+    its counts of positives, arrivals and conditioned trajectories come back with it. A node
+    alone in the frontier keeps working."""
+    from gstlo_cli.learn.grounder import ImportantState
+    from gstlo_cli.learn.representation import RepresentationConfig
+
+    torch.set_num_threads(1)
+    kw = dict(
+        representation=RepresentationConfig(kind="pixels"), similarity=0.9999, node_turn_steps=100
+    )
+    g = make_grounder(**kw)
+    env = g.envs[0]
+    for i, cell in enumerate([(0, 0), (2, 2)]):
+        g.S_I.append(ImportantState(i, cell_views(env, cell)[0], 0, 0, 0, "v0", 0))
+    g._refresh_si()
+    fsm = g.rebuilt[0]
+    fsm.expand([0, 1], g.rng)
+    g._new_working_node(0)
+    first = fsm.working_node
+    g._node_stats[0].update(positives=3, arrivals=7)
+    fsm.record_trajectories(9)
+    g.env_steps = 99
+    g._discover(0)
+    assert fsm.working_node == first  # its turn is not over
+    g.env_steps = 100
+    g._discover(0)
+    (event,) = [e for e in g.log if e["event"] == "deferred"]
+    assert event["node"] == first and event["positives"] == 3 and event["conditioned"] == 9
+    assert fsm.working_node not in (first, None) and first in fsm.frontier
+    assert g._node_stats[0] == {"arrivals": 0, "leaf_hits": 0, "positives": 0, "turn_start": 100}
+    # the checkpoint holds what the deferred node carries
+    h = make_grounder(**kw)
+    h.load_state_dict(g.state_dict())
+    assert h._carried == g._carried and h.rebuilt[0].deferred == {first: 9}
+    fsm.close_dead_end(g.rng)
+    g._new_working_node(0)
+    assert fsm.working_node == first and fsm.conditioned_count == 9
+    assert g._node_stats[0]["positives"] == 3 and g._node_stats[0]["arrivals"] == 7
+    g.env_steps = 500
+    g._discover(0)  # alone in the frontier now
+    assert fsm.working_node == first
+    assert len([e for e in g.log if e["event"] == "deferred"]) == 1
+    # off by default: no turn is counted
+    assert LearnerConfig().node_turn_steps == 0

@@ -184,3 +184,25 @@ def test_a_changed_choice_of_next_states_starts_the_count_again():
     del old["since_change"], old["decision"]
     back = RebuiltFSM.from_json(old)
     assert back.since_change == 4 and back.decision == ()
+
+
+def test_a_deferred_node_goes_back_to_the_frontier_with_its_count():
+    rng = np.random.default_rng(0)
+    r = RebuiltFSM(3)
+    assert not r.defer(rng) and r.working_node == "v0"  # alone in the frontier
+    r.expand([0, 1], rng)
+    first = r.working_node
+    r.record_trajectories(5)
+    assert r.record_discovery([4])
+    assert r.defer(rng)
+    assert r.working_node not in (first, None) and sorted(r.frontier) == ["n1", "n2"]
+    assert r.deferred == {first: 5} and r.discovered[first] == [] and r.conditioned_count == 0
+    back = RebuiltFSM.from_json(json.loads(json.dumps(r.to_json())))
+    assert back.deferred == {first: 5} and back.working_node == r.working_node
+    old = r.to_json()
+    del old["deferred"]  # runs saved before node_turn_steps
+    assert RebuiltFSM.from_json(old).deferred == {}
+    r.record_trajectories(2)
+    r.close_dead_end(rng)  # the other node: the deferred one works again, with its count
+    assert r.working_node == first and r.conditioned_count == 5 and r.deferred == {}
+    assert r.since_discovery == 0 and not r.stale

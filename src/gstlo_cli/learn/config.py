@@ -216,6 +216,16 @@ class LearnerConfig(ConfigFile):
     trajectories is given up on (before max_node_trajectories); so is a reopened node whose
     first this many conditioned trajectories held fewer than importance.min_positive
     successes that avoided its known children."""
+    node_turn_steps: int = 0
+    """Environment steps a working node may hold before it is put back into the frontier
+    unclosed and another frontier node works (``RebuiltFSM.defer``); 0 turns it off (the
+    paper: a working node works until it is fully discovered). A deferred node keeps its
+    stored runs, its counts of positives, arrivals and conditioned trajectories (so
+    ``max_node_trajectories`` counts all its turns), and finds its candidates afresh when it is
+    drawn again. Why (paper silent): in the 9 x 9 / 7-letter protocol the 1 M steps ran out with
+    the trees incomplete in 10 of 12 runs, and single nodes held the budget for 150 k to 500 k
+    steps while others waited in the frontier (a node starved of successes, or one with
+    candidates but no cover of them)."""
     reopen_incomplete: bool = True
     """Once every task's tree is closed, put back into the frontier (once) each node with fewer
     children than the task language's shape allows at its depth (``RebuiltFSM.incomplete_nodes``:
@@ -274,6 +284,8 @@ class LearnerConfig(ConfigFile):
         _positive(self, "", ["buffer_capacity_states", "max_episode_steps", "metrics_every"])
         if self.buffer_capacity_mib is not None and not self.buffer_capacity_mib > 0:
             raise ConfigError("buffer_capacity_mib", "must be > 0 or none")
+        if self.node_turn_steps < 0:
+            raise ConfigError("node_turn_steps", "must be >= 0 (0 turns it off)")
         if self.restart_unmatched < 0:
             raise ConfigError("restart_unmatched", "must be >= 0 (0 turns it off)")
         _unit_interval(self, "", ["similarity", "leaf_fraction"])

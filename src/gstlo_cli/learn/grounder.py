@@ -297,6 +297,8 @@ class Grounder:
         self._since_metrics = 0
         self._recent = [deque(maxlen=100) for _ in tasks]
         self._node_stats = [{"arrivals": 0, "leaf_hits": 0, "positives": 0} for _ in tasks]
+        # node -> its _node_stats, for frontier nodes put back unclosed (node_turn_steps)
+        self._carried: list[dict[str, dict[str, int]]] = [{} for _ in tasks]
         self._pending: list[list[ImportantState]] = [[] for _ in tasks]
         self._ff_finished = False
         self.restarts = 0
@@ -428,6 +430,7 @@ class Grounder:
         for k, old in enumerate(self.rebuilt):
             self._event(k, "restarted", attempt=self.restarts, tree=old.to_json())
             self.rebuilt[k] = old.grown_again()
+            self._carried[k] = {}
             if self.explorers:
                 self.explorers[k].reset()
             self._new_working_node(k)
@@ -860,6 +863,23 @@ class Grounder:
             )
             fsm.close_dead_end(self.rng)
             self._new_working_node(k)
+        elif (
+            cfg.node_turn_steps
+            and self.env_steps - stats.get("turn_start", 0) >= cfg.node_turn_steps
+            and len(fsm.frontier) > 1
+        ):
+            # node_turn_steps: the node has held the budget long enough; another one works
+            self._event(
+                k,
+                "deferred",
+                node=node,
+                positives=positives,
+                candidates=len(cand),
+                conditioned=fsm.conditioned_count,
+            )
+            self._carried[k][node] = dict(stats)
+            fsm.defer(self.rng)
+            self._new_working_node(k)
 
     def _decide(
         self,
@@ -940,7 +960,11 @@ class Grounder:
                 self._event(k, "reopened", nodes=nodes)
                 if self.config.reopen_reset_policy and self.explorers:
                     self.explorers[k].reset()
-        self._node_stats[k] = {"arrivals": 0, "leaf_hits": 0, "positives": 0}
+        node = self.rebuilt[k].working_node
+        fresh = {"arrivals": 0, "leaf_hits": 0, "positives": 0}
+        self._node_stats[k] = self._carried[k].pop(node, fresh) if node is not None else fresh
+        if self.config.node_turn_steps:
+            self._node_stats[k]["turn_start"] = self.env_steps
         self._pending[k] = []
         if self.config.importance.reset_per_node:
             self.importance[k].reset()
@@ -1066,6 +1090,7 @@ class Grounder:
             "since_metrics": self._since_metrics,
             "recent": [list(map(bool, d)) for d in self._recent],
             "node_stats": [dict(s) for s in self._node_stats],
+            "carried": [{n: dict(s) for n, s in c.items()} for c in self._carried],
             "pending": [
                 [{k: v for k, v in dataclasses.asdict(c).items() if k != "obs"} for c in p]
                 for p in self._pending
@@ -1127,6 +1152,10 @@ class Grounder:
         self._since_metrics = int(meta["since_metrics"])
         self._recent = [deque(d, maxlen=100) for d in meta["recent"]]
         self._node_stats = [dict(s) for s in meta["node_stats"]]
+        # checkpoints written before node_turn_steps have no carried stats
+        self._carried = [
+            {n: dict(s) for n, s in c.items()} for c in meta.get("carried", [{}] * len(self.tasks))
+        ]
         self._pending = [
             [ImportantState(obs=o.numpy()[i].copy(), **d) for i, d in enumerate(p)]
             for p, o in zip(meta["pending"], state["pending_obs"], strict=True)

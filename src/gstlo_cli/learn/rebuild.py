@@ -21,6 +21,10 @@ important state in the shared ordered set ``S_I``. The graph has the layout of c
   symbols keeps it). A node with fewer children than every task prefix of its depth that it
   could stand for cannot be complete: some branch was never taken. Such nodes go back to the
   frontier once, with their children so far kept in ``reopened``.
+- ``defer`` (not in the paper; ``LearnerConfig.node_turn_steps``): the working node goes back
+  into the frontier unclosed and the next working node is drawn among the *other* frontier
+  nodes; its count of conditioned trajectories is kept in ``deferred`` and restored when it is
+  drawn again, so the budgets that give a node up count all its turns.
 
 Node names are ``n1, n2, ...`` in creation order, so a run with one seed names them the same.
 """
@@ -67,6 +71,8 @@ class RebuiltFSM:
         self.dead_ends: list[str] = []
         self.reopened: dict[str, list[int]] = {}
         """Nodes put back into the frontier (``reopen``) -> their children's states then."""
+        self.deferred: dict[str, int] = {}
+        """Frontier nodes put back unclosed (``defer``) -> their ``conditioned_count`` then."""
         self._next_id = 1
 
     # -- queries ---------------------------------------------------------------------------
@@ -186,6 +192,23 @@ class RebuiltFSM:
         self.since_change = 0
         return True
 
+    def defer(self, rng: np.random.Generator) -> bool:
+        """Put the working node back into the frontier unclosed and draw the next working node
+        among the other frontier nodes (``LearnerConfig.node_turn_steps``). Its next states
+        found so far are dropped (the grounder drops its pending candidates with them); its
+        ``conditioned_count`` comes back with it. False, and nothing changes, when it is the
+        only frontier node."""
+        node = self.working_node
+        if node is None:
+            raise ValueError("RebuiltFSM: no working node (the FSM is fully rebuilt)")
+        others = [n for n in self.frontier if n != node]
+        if not others:
+            return False
+        self.deferred[node] = self.conditioned_count
+        self.discovered[node] = []
+        self._choose_working(rng, among=others)
+        return True
+
     @property
     def stale(self) -> bool:
         """K conditioned trajectories without a discovery at the working node (Alg. 1, l. 30)."""
@@ -240,13 +263,15 @@ class RebuiltFSM:
         self.frontier.remove(node)
         return node
 
-    def _choose_working(self, rng: np.random.Generator) -> None:
+    def _choose_working(self, rng: np.random.Generator, among: list[str] | None = None) -> None:
         self.since_discovery = 0
         self.conditioned_count = 0
         self.since_change = 0
         self.decision = ()
-        if self.frontier:
-            self.working_node = self.frontier[int(rng.integers(0, len(self.frontier)))]
+        pool = self.frontier if among is None else among
+        if pool:
+            self.working_node = pool[int(rng.integers(0, len(pool)))]
+            self.conditioned_count = self.deferred.pop(self.working_node, 0)
         else:
             self.working_node = None
 
@@ -266,6 +291,7 @@ class RebuiltFSM:
             "decision": list(self.decision),
             "dead_ends": list(self.dead_ends),
             "reopened": {k: list(v) for k, v in self.reopened.items()},
+            "deferred": dict(self.deferred),
             "next_id": self._next_id,
         }
 
@@ -283,6 +309,7 @@ class RebuiltFSM:
         out.decision = tuple(int(x) for x in data.get("decision", ()))
         out.dead_ends = list(data["dead_ends"])
         out.reopened = {k: [int(x) for x in v] for k, v in data.get("reopened", {}).items()}
+        out.deferred = {k: int(v) for k, v in data.get("deferred", {}).items()}
         out._next_id = int(data["next_id"])
         return out
 
