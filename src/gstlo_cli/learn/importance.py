@@ -92,6 +92,11 @@ Decisions (the paper is silent or the probe of DESIGN.md section 5 showed a need
   default: in the 9 x 9 run of ``(f|a|d)&(b|g|c;e)`` it filled ``v0`` with a cell next to ``e``
   (candidates met first include such cells as well as letters), and that run ended at 0.57
   against 0.86 without it (one seed, and the number of FF heads changed in the same run).
+  Rerun on the 12 cells of seeds 3 and 4 of that protocol at 400 steps of eq. 5 per period
+  (2026-12-17): 0.74 against 0.70 side by side (95 % bootstrap interval of the difference
+  -0.15 to +0.20; 5 higher, 4 equal, 3 lower). It grounds every first letter at once where
+  they are the candidates, and fills ``S_I`` with cells next to letters where those are
+  (146 important states against 128, 62 and 59 of them letters).
 - ``max_cover_size`` (default None): the largest set tried as a cover; None takes the task's
   branching at the node's depth (the most next symbols any prefix of that length has in the
   task language; 6 at ``v0`` of ``(f|a|d)&(b|g|c;e)``) but never fewer than ``MIN_COVER_SIZE``
