@@ -225,7 +225,10 @@ class LearnerConfig(ConfigFile):
     drawn again. Why (paper silent): in the 9 x 9 / 7-letter protocol the 1 M steps ran out with
     the trees incomplete in 10 of 12 runs, and single nodes held the budget for 150 k to 500 k
     steps while others waited in the frontier (a node starved of successes, or one with
-    candidates but no cover of them)."""
+    candidates but no cover of them). Measured at 50,000 on the 12 cells of seeds 3 and 4 of
+    that protocol side by side with the default (2026-12-17): 0.79 against 0.70, mean
+    difference +0.08, 95 % bootstrap interval +0.02 to +0.14, 5 higher, 7 equal, 0 lower.
+    Off until it is measured on more seeds and on Room (docs/benchmarks.md)."""
     reopen_incomplete: bool = True
     """Once every task's tree is closed, put back into the frontier (once) each node with fewer
     children than the task language's shape allows at its depth (``RebuiltFSM.incomplete_nodes``:
