@@ -692,3 +692,39 @@ def test_a_node_that_held_its_turn_is_deferred_and_keeps_its_counts():
     assert len([e for e in g.log if e["event"] == "deferred"]) == 1
     # off by default: no turn is counted
     assert LearnerConfig().node_turn_steps == 0
+
+
+def test_a_checkpoint_taken_between_turns_resumes_as_the_run_goes_on(tmp_path):
+    """With ``node_turn_steps`` on, a checkpoint written after a node was deferred holds the
+    turn's state (its start, the carried counts, the deferred conditioned count): the resumed
+    run defers, draws and restores exactly as the uninterrupted one."""
+    torch.set_num_threads(1)
+    # a&b on the tiny world: v0 expands into a and b at 5,160 steps, and each child then holds
+    # its turn until it is deferred (measured with this config: deferrals at 6,504 and 7,968).
+    g = make_grounder(task="a&b", node_turn_steps=300)
+    g.run(7000)
+    g.restart_episodes()
+    assert [e["event"] for e in g.log].count("deferred") == 1
+    path = tmp_path / "ck.pt"
+    torch.save(g.state_dict(), path)
+    g.run(10_000)
+    h = make_grounder(task="a&b", node_turn_steps=300)
+    h.load_state_dict(torch.load(path, weights_only=True))
+    h.run(10_000)
+    assert h.env_steps == g.env_steps
+    assert h.log == g.log
+    assert h.losses == g.losses
+    assert [s.obs.tobytes() for s in h.S_I] == [s.obs.tobytes() for s in g.S_I]
+    # after the checkpoint the node deferred before it came back, and was deferred again
+    turns = [(e["event"], e["node"]) for e in g.log if e["event"] in ("working_node", "deferred")]
+    first = turns[0][1]
+    assert turns[:3] == [
+        ("working_node", first),
+        ("deferred", first),
+        ("working_node", turns[2][1]),
+    ]
+    later = [
+        e for e in g.log if e["env_steps"] > 7000 and e["event"] in ("working_node", "deferred")
+    ]
+    assert ("working_node", first) in [(e["event"], e["node"]) for e in later]
+    assert "deferred" in [e["event"] for e in later]
