@@ -227,8 +227,10 @@ class LearnerConfig(ConfigFile):
     steps while others waited in the frontier (a node starved of successes, or one with
     candidates but no cover of them). Measured at 50,000 on the 12 cells of seeds 3 and 4 of
     that protocol side by side with the default (2026-12-17): 0.79 against 0.70, mean
-    difference +0.08, 95 % bootstrap interval +0.02 to +0.14, 5 higher, 7 equal, 0 lower.
-    Off until it is measured on more seeds and on Room (docs/benchmarks.md)."""
+    difference +0.08, 95 % bootstrap interval +0.02 to +0.14, 5 higher, 7 equal, 0 lower; but
+    over all 30 cells (seeds 0 to 4), against the default rerun at the same learner: 0.78
+    against 0.75, +0.03, interval -0.01 to +0.08, 9 higher, 17 equal, 4 lower. No effect
+    shown, so it is off (docs/benchmarks.md)."""
     reopen_incomplete: bool = True
     """Once every task's tree is closed, put back into the frontier (once) each node with fewer
     children than the task language's shape allows at its depth (``RebuiltFSM.incomplete_nodes``:
