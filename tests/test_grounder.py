@@ -243,21 +243,28 @@ def test_grounds_a_then_b_on_tiny_world():
     assert len(rec.found) == len(g.S_I)
 
 
-def test_checkpoint_round_trip_weights_only(tmp_path):
+def resumed_equals_uninterrupted(path, at: int, until: int, **kw) -> Grounder:
+    """Run a grounder to ``at`` steps, checkpoint it (weights only) and run on to ``until``; a
+    fresh grounder loaded from the checkpoint and run to ``until`` must have learned the same.
+    Returns the uninterrupted one."""
     torch.set_num_threads(1)
-    g = make_grounder()
-    g.run(3000)
+    g = make_grounder(**kw)
+    g.run(at)
     g.restart_episodes()
-    path = tmp_path / "ck.pt"
     torch.save(g.state_dict(), path)
-    g.run(5000)
-    h = make_grounder()
+    g.run(until)
+    h = make_grounder(**kw)
     h.load_state_dict(torch.load(path, weights_only=True))
-    h.run(5000)
+    h.run(until)
     assert h.env_steps == g.env_steps
     assert h.log == g.log
     assert h.losses == g.losses
     assert [s.obs.tobytes() for s in h.S_I] == [s.obs.tobytes() for s in g.S_I]
+    return g
+
+
+def test_checkpoint_round_trip_weights_only(tmp_path):
+    resumed_equals_uninterrupted(tmp_path / "ck.pt", 3000, 5000)
 
 
 def test_bad_input_messages():
@@ -698,23 +705,13 @@ def test_a_checkpoint_taken_between_turns_resumes_as_the_run_goes_on(tmp_path):
     """With ``node_turn_steps`` on, a checkpoint written after a node was deferred holds the
     turn's state (its start, the carried counts, the deferred conditioned count): the resumed
     run defers, draws and restores exactly as the uninterrupted one."""
-    torch.set_num_threads(1)
     # a&b on the tiny world: v0 expands into a and b at 5,160 steps, and each child then holds
     # its turn until it is deferred (measured with this config: deferrals at 6,504 and 7,968).
-    g = make_grounder(task="a&b", node_turn_steps=300)
-    g.run(7000)
-    g.restart_episodes()
-    assert [e["event"] for e in g.log].count("deferred") == 1
-    path = tmp_path / "ck.pt"
-    torch.save(g.state_dict(), path)
-    g.run(10_000)
-    h = make_grounder(task="a&b", node_turn_steps=300)
-    h.load_state_dict(torch.load(path, weights_only=True))
-    h.run(10_000)
-    assert h.env_steps == g.env_steps
-    assert h.log == g.log
-    assert h.losses == g.losses
-    assert [s.obs.tobytes() for s in h.S_I] == [s.obs.tobytes() for s in g.S_I]
+    g = resumed_equals_uninterrupted(
+        tmp_path / "ck.pt", 7000, 10_000, task="a&b", node_turn_steps=300
+    )
+    before = [e["event"] for e in g.log if e["env_steps"] <= 7000]
+    assert before.count("deferred") == 1
     # after the checkpoint the node deferred before it came back, and was deferred again
     turns = [(e["event"], e["node"]) for e in g.log if e["event"] in ("working_node", "deferred")]
     first = turns[0][1]
