@@ -713,15 +713,13 @@ def test_a_checkpoint_taken_between_turns_resumes_as_the_run_goes_on(tmp_path):
     before = [e["event"] for e in g.log if e["env_steps"] <= 7000]
     assert before.count("deferred") == 1
     # after the checkpoint the node deferred before it came back, and was deferred again
-    turns = [(e["event"], e["node"]) for e in g.log if e["event"] in ("working_node", "deferred")]
-    first = turns[0][1]
-    assert turns[:3] == [
+    turns = [e for e in g.log if e["event"] in ("working_node", "deferred")]
+    first = turns[0]["node"]
+    assert [(e["event"], e["node"]) for e in turns[:2]] == [
         ("working_node", first),
         ("deferred", first),
-        ("working_node", turns[2][1]),
     ]
-    later = [
-        e for e in g.log if e["env_steps"] > 7000 and e["event"] in ("working_node", "deferred")
-    ]
-    assert ("working_node", first) in [(e["event"], e["node"]) for e in later]
-    assert "deferred" in [e["event"] for e in later]
+    assert turns[2]["event"] == "working_node" and turns[2]["node"] != first
+    later = [(e["event"], e["node"]) for e in turns if e["env_steps"] > 7000]
+    assert ("working_node", first) in later
+    assert "deferred" in [kind for kind, _ in later]
