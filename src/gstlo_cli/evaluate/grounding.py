@@ -19,7 +19,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -105,6 +105,7 @@ class Session:
         self.grounder = Grounder(self.vec_envs, job.tasks, config, job.seed, self.recorder)
         self.started = time.perf_counter()
         self._matching_cache: tuple[Any, Any] | None = None
+        self._ends: list[Any] = []
 
     def close(self) -> None:
         for env in self.vec_envs:
@@ -148,13 +149,18 @@ class Session:
 
     # -- the evaluator -----------------------------------------------------------------------
 
-    def labeling_function(self, labeling: dict[int, str], candidates: dict[str, list[int]]):
+    def labeling_function(
+        self, labeling: dict[int, str], candidates: dict[str, list[int]], ends: Sequence[Any] = ()
+    ):
+        """The labeling function over ``S_I`` and then the end states ``ends`` (indices
+        ``len(S_I)`` on; ``learn.end_states``)."""
         from gstlo_cli.ground.labeling import LabelingFunction
 
         states = self.grounder.important_states
+        rows = [s["embedding"] for s in states] + [e.embedding for e in ends]
         embeddings = (
-            np.stack([s["embedding"] for s in states])
-            if states
+            np.stack(rows)
+            if rows
             else np.zeros((0, self.grounder.representation.dim), dtype=np.float32)
         )
         return LabelingFunction(
@@ -163,17 +169,41 @@ class Session:
             labeling,
             self.config.similarity,
             candidates,
+            headed=len(states),
         )
 
+    def end_states(self) -> list[Any]:
+        """The run's end states now (``LearnerConfig.end_states``; empty when it is off)."""
+        return self.grounder.end_states() if self.config.end_states else []
+
+    def _where(self, index: int, ends: Sequence[Any]) -> tuple[int, int] | None:
+        """The evaluator's position of important state ``index`` (end states after ``S_I``)."""
+        n = len(self.grounder.S_I)
+        if index < n:
+            return self.recorder.position_of_important(index)
+        e = ends[index - n]
+        try:
+            return self.recorder.position_at(e.episode_id, e.t)
+        except KeyError:
+            return None
+
+    def _truth_of_end(self, e: Any) -> frozenset[str]:
+        try:
+            return self.recorder.labels_at(e.episode_id, e.t)
+        except KeyError:  # an episode the evaluator no longer holds (an older checkpoint)
+            return frozenset()
+
     def _trajectories_per_task(self, fn, limit: int = 200) -> list[list[tuple]]:
-        """Stored trajectories as (important states per step, success bit), per task."""
+        """Stored trajectories as (important states per step, success bit), per task: the
+        latest ``limit`` successes and the latest ``limit`` failures of each (successes are
+        few in a hard task, and they are what tells symbols apart)."""
         per_task: list[list[tuple]] = [[] for _ in self.job.tasks]
-        trajectories = list(self.grounder.positive) + list(self.grounder.negative)
-        trajectories.sort(key=lambda tr: tr.episode_id)
         chosen: list[Any] = []
         for k in range(len(self.job.tasks)):
-            chosen += [tr for tr in trajectories if tr.task == k][-limit:]
-        if not chosen or not len(self.grounder.S_I):
+            for buffer in (self.grounder.positive, self.grounder.negative):
+                mine = sorted((tr for tr in buffer if tr.task == k), key=lambda tr: tr.episode_id)
+                chosen += mine[-limit:]
+        if not chosen or not len(fn.state_embeddings):
             return per_task
         obs = np.concatenate([tr.obs for tr in chosen])
         states = fn.states(obs)
@@ -188,7 +218,13 @@ class Session:
 
     def evaluate(self, full: bool = False) -> dict[str, Any]:
         """Matching, labeling and the evaluator's scores now. ``full`` adds the tables."""
-        from gstlo_cli.ground.matching import grounding_accuracy, match, naming_accuracy, rank
+        from gstlo_cli.ground.matching import (
+            extend,
+            grounding_accuracy,
+            match,
+            naming_accuracy,
+            rank,
+        )
 
         g = self.grounder
         rebuilt = [(r.graph, r.frontier) for r in g.rebuilt]
@@ -208,16 +244,31 @@ class Session:
             matching = match(rebuilt, g.task_fsms)
             self._matching_cache = (key, matching)
         truth = {i: self.recorder.truth_of_important(i) for i in range(len(g.S_I))}
-        candidates = matching.candidates()
+        ends = self.end_states()
+        n = len(g.S_I)
+        truth |= {n + j: self._truth_of_end(e) for j, e in enumerate(ends)}
         consistency = None
-        if full and matching.fits:
-            probe = self.labeling_function(matching.labelings[0], candidates)
+        if full and (matching.fits or ends):
+            probe = self.labeling_function(
+                matching.labelings[0] if matching.fits else {}, matching.candidates(), ends
+            )
             trajectories = self._trajectories_per_task(probe)
-            rank(matching, g.task_fsms, trajectories)
-            best = matching.best()
+            if matching.fits:
+                rank(matching, g.task_fsms, trajectories)
+            if ends:
+                # Named by agreement, into a new Matching (the cached one stays the trees').
+                matching = extend(
+                    matching,
+                    list(range(n, n + len(ends))),
+                    {n + j: e.tasks for j, e in enumerate(ends)},
+                    g.task_fsms,
+                    trajectories,
+                )
             consistency = max(matching.scores) if matching.scores else None
-        else:
-            best = matching.best()
+        if full:
+            self._ends = ends  # what write_outputs saves with this summary
+        best = matching.best()
+        candidates = matching.candidates()
         all_symbols = tuple(sorted(set(self.job_symbols())))
         accuracy = grounding_accuracy(all_symbols, list(truth.values()))
         naming = naming_accuracy(matching, truth) if matching.fits else 0.0
@@ -229,6 +280,7 @@ class Session:
             "naming_accuracy": naming,
             "success_rate": g.success_rate,
             "important_states": len(g.S_I),
+            "end_states": len(ends),
             "labelings_fitting": len(matching.labelings),
             "matching_exact": matching.exact,
             "matching_approximate": matching.approximate,
@@ -242,18 +294,20 @@ class Session:
             return result
         result["consistency"] = consistency
         result["labeling"] = {
-            symbol: self._label_row(symbol, named, candidates, best, truth)
+            symbol: self._label_row(symbol, named, candidates, best, truth, ends)
             for symbol in all_symbols
         }
         result["important_state_table"] = [
             {
                 "index": i,
+                "kind": "S_I" if i < n else "end",
                 "symbols_true": sorted(truth[i]),
-                "position": self.recorder.position_of_important(i),
-                "where": self._describe(self.recorder.position_of_important(i)),
+                "position": self._where(i, ends),
+                "where": self._describe(self._where(i, ends)),
                 "named_as": (best or {}).get(i),
             }
-            for i in range(len(g.S_I))
+            | ({"successes": ends[i - n].successes} if i >= n else {})
+            for i in range(n + len(ends))
         ]
         result["matching"] = {
             "labelings": [{str(k): v for k, v in lab.items()} for lab in matching.labelings[:50]],
@@ -276,13 +330,14 @@ class Session:
         describe = getattr(self.evaluator_env.unwrapped, "describe", None)
         return describe(tuple(pos)) if describe is not None else str(tuple(pos))
 
-    def _label_row(self, symbol, named, candidates, best, truth) -> dict[str, Any]:
+    def _label_row(self, symbol, named, candidates, best, truth, ends=()) -> dict[str, Any]:
         if symbol in named:
             state = named[symbol]
             return {
                 "state": state,
+                "kind": "S_I" if state < len(self.grounder.S_I) else "end",
                 "candidates": [state],
-                "where": self._describe(self.recorder.position_of_important(state)),
+                "where": self._describe(self._where(state, ends)),
                 "correct": symbol in truth.get(state, ()),
             }
         cands = candidates.get(symbol, [])
@@ -313,7 +368,9 @@ class Session:
             int(s["state"]): sym for sym, s in summary["labeling"].items() if s["state"] is not None
         }
         fn = self.labeling_function(
-            named if summary.get("unambiguous") else best, summary["candidates"]
+            named if summary.get("unambiguous") else best,
+            summary["candidates"],
+            self._ends,
         )
         fn.save(self.paths.labeling)
         atomic_write_json(
@@ -422,6 +479,7 @@ _METRIC_KEYS = (
     "naming_accuracy",
     "success_rate",
     "important_states",
+    "end_states",
     "labelings_fitting",
     "named",
     "symbols",

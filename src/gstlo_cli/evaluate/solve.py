@@ -266,11 +266,20 @@ class Solver:
         ``allow_ambiguous``)."""
         out = {}
         cands = getattr(self.labeling, "candidates", {}) or {}
+        headed = getattr(self.labeling, "headed", len(self.labeling.state_embeddings))
         for index, symbol in sorted(self.labeling.symbols.items()):
+            if index >= headed:  # an end state: no FF head leads there
+                continue
             if not self.allow_ambiguous and len(cands.get(symbol, [index])) > 1:
                 continue
             out[symbol] = int(index)
         return out
+
+    @property
+    def end_named(self) -> dict[str, int]:
+        """Symbols named only by an end state (``learn.end_states``), which no FF head reaches."""
+        headed = getattr(self.labeling, "headed", len(self.labeling.state_embeddings))
+        return {s: int(i) for i, s in self.labeling.symbols.items() if i >= headed}
 
     @property
     def ambiguous(self) -> dict[str, list[int]]:
@@ -301,9 +310,14 @@ class Solver:
         missing = [s for s in used if s not in grounded]
         if missing:
             parts = []
+            end_named = self.end_named
             for s in missing:
                 cands = self.ambiguous.get(s)
-                if cands and s in self.labeling.symbols.values():
+                if s in end_named:
+                    parts.append(
+                        f"{s} (named by end state {end_named[s]}, which no FF head leads to)"
+                    )
+                elif cands and s in self.labeling.symbols.values():
                     parts.append(
                         f"{s} (ambiguous: candidate important states "
                         f"{', '.join(map(str, cands))}; --allow-ambiguous uses the best guess)"
@@ -691,7 +705,10 @@ def load_solver(root: str | Path, allow_ambiguous: bool = False) -> Solver:
     except (RuntimeError, KeyError, TypeError) as exc:
         raise SolveError(f"{paths.checkpoint}: FF weights do not fit its config: {exc}") from None
     net.eval()
-    bad = [i for i in labeling.symbols if i >= min(len(state_obs), ff_cfg.max_heads)]
+    headed = getattr(labeling, "headed", len(labeling.state_embeddings))
+    bad = [i for i in labeling.symbols if i < headed and i >= min(len(state_obs), ff_cfg.max_heads)]
+    if headed > len(state_obs):
+        bad = sorted(set(bad) | {i for i in labeling.symbols if len(state_obs) <= i < headed})
     if bad:
         raise SolveError(
             f"{paths.labeling}: names important states {bad}, which the checkpoint lacks"

@@ -37,10 +37,15 @@ class TransferError(ValueError):
 
 
 def grounded_symbols(root: Path) -> dict[str, int]:
-    """symbol -> important-state index of a finished run, named unambiguously."""
+    """symbol -> important-state index of a finished run, named unambiguously (end states,
+    which have no FF head, are left out: the new run grounds them afresh)."""
     data = read_json(Path(root) / "labeling.json", "labeling")
     rows = data.get("symbols", {})
-    return {s: int(r["state"]) for s, r in rows.items() if r.get("state") is not None}
+    return {
+        s: int(r["state"])
+        for s, r in rows.items()
+        if r.get("state") is not None and r.get("kind", "S_I") == "S_I"
+    }
 
 
 def prepare_transfer(

@@ -33,6 +33,7 @@ class LabelingFunction:
         symbols: Mapping[int, str],
         kappa: float,
         candidates: Mapping[str, list[int]] | None = None,
+        headed: int | None = None,
     ) -> None:
         self.representation = representation
         self.state_embeddings = np.asarray(state_embeddings, dtype=np.float32)
@@ -40,6 +41,11 @@ class LabelingFunction:
         self.kappa = float(kappa)
         self.candidates = {k: list(v) for k, v in (candidates or {}).items()}
         n = len(self.state_embeddings)
+        self.headed = n if headed is None else int(headed)
+        """The first ``headed`` states are ``S_I`` (each with an FF head); the rest are end
+        states (``learn.end_states``), which the FF heads cannot lead to."""
+        if not 0 <= self.headed <= n:
+            raise LabelingError(f"labeling has {self.headed} headed states of only {n}")
         bad = [k for k in self.symbols if not 0 <= k < n]
         if bad:
             raise LabelingError(f"labeling names important states {bad} of only {n}")
@@ -83,6 +89,7 @@ class LabelingFunction:
             "symbols": {str(k): v for k, v in self.symbols.items()},
             "candidates": self.candidates,
             "kappa": self.kappa,
+            "headed": self.headed,
         }
 
     def save(self, path: str | Path) -> None:
@@ -108,7 +115,14 @@ class LabelingFunction:
                 rep.net.eval()
             embeddings = state["state_embeddings"].numpy()
             symbols = {int(k): v for k, v in state["symbols"].items()}
-            return cls(rep, embeddings, symbols, state["kappa"], state.get("candidates"))
+            return cls(
+                rep,
+                embeddings,
+                symbols,
+                state["kappa"],
+                state.get("candidates"),
+                state.get("headed"),
+            )
         except (KeyError, TypeError, RuntimeError, AttributeError) as exc:
             raise LabelingError(f"damaged labeling: {exc}") from None
 

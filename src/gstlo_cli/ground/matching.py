@@ -690,3 +690,96 @@ def node_correspondence(
             }
             current[child] = nxt
     return out
+
+
+#: Agreement evaluations ``extend`` may spend naming end states, over all base labelings.
+EXTEND_BUDGET = 20_000
+
+
+def last_symbols(formula_fsm: nx.DiGraph) -> frozenset[str]:
+    """The symbols that can end a word of the task (the subgoals joined to ``vT``)."""
+    end = accepting_node(formula_fsm)
+    return frozenset(formula_fsm.nodes[u]["symbol"] for u in formula_fsm.predecessors(end))
+
+
+def extend(
+    matching: Matching,
+    extras: Sequence[int],
+    tasks_of: Mapping[int, Collection[int]],
+    task_fsms: Sequence[nx.DiGraph],
+    trajectories_per_task: Sequence[Sequence[tuple[Sequence[Iterable[int]], bool]]],
+    budget: int = EXTEND_BUDGET,
+) -> Matching:
+    """Name the end states ``extras`` (``learn.end_states``: important-state indices that no
+    rebuilt FSM holds) by agreement with the stored trajectories (DESIGN.md 6: "use it to rank
+    candidates").
+
+    An end state ended stored successes of the tasks ``tasks_of[x]``, so its symbol is one
+    that can end a word of each of them (``last_symbols``). For every fitting labeling (the
+    empty one when none fits), each extra gets one of those symbols that the labeling leaves
+    unnamed, or none, one-to-one; every such extension is scored with ``rank``'s agreement, and
+    the labeling is kept with each of its best-scoring extensions (ties kept: an end state
+    whose symbol the runs cannot tell stays a candidate of several symbols, or of none, and is
+    not named). The agreement is that of the extended labeling itself, so a symbol that no
+    extension can name (it never ends a word, and the trees missed it) keeps it below 1.
+
+    When the extensions of all labelings would take more than ``budget`` evaluations, nothing
+    is extended and ``Matching.truncated`` is set.
+    """
+    import itertools
+
+    extras = [int(x) for x in extras]
+    if not extras:
+        return matching
+    compiled = [
+        (fsm, _CompiledRuns(list(trajs)))
+        for fsm, trajs in zip(task_fsms, trajectories_per_task, strict=True)
+        if trajs
+    ]
+    ends = [last_symbols(fsm) for fsm in task_fsms]
+    allowed = {
+        x: frozenset.intersection(*[ends[k] for k in tasks_of[x]]) if tasks_of[x] else frozenset()
+        for x in extras
+    }
+    bases = matching.labelings or [{}]
+
+    def options(base: Mapping[int, str]) -> list[list[str | None]]:
+        free = set(matching.symbols) - set(base.values())
+        return [[None, *sorted(allowed[x] & free)] for x in extras]
+
+    total = 0
+    for base in bases:
+        n = 1
+        for o in options(base):
+            n *= len(o)
+        total += n
+    if total > budget:
+        return dataclasses.replace(matching, truncated=True)
+
+    def score(labeling: Mapping[int, str]) -> float:
+        parts = [runs.agreement(labeling, fsm) for fsm, runs in compiled]
+        return sum(parts) / len(parts) if parts else 1.0
+
+    labelings: list[dict[int, str]] = []
+    scores: list[float] = []
+    for base in bases:
+        best: list[dict[int, str]] = []
+        top = -1.0
+        for choice in itertools.product(*options(base)):
+            named = [s for s in choice if s is not None]
+            if len(named) != len(set(named)):
+                continue
+            lab = dict(base) | {x: s for x, s in zip(extras, choice, strict=True) if s is not None}
+            value = score(lab)
+            if value > top + 1e-12:
+                top, best = value, [lab]
+            elif value > top - 1e-12:
+                best.append(lab)
+        labelings += best
+        scores += [top] * len(best)
+    return dataclasses.replace(
+        matching,
+        states=tuple(matching.states) + tuple(x for x in extras if x not in matching.states),
+        labelings=labelings,
+        scores=scores,
+    )

@@ -231,6 +231,15 @@ class LearnerConfig(ConfigFile):
     over all 30 cells (seeds 0 to 4), against the default rerun at the same learner: 0.78
     against 0.75, +0.03, interval -0.01 to +0.08, 9 higher, 17 equal, 4 lower. No effect
     shown, so it is off (docs/benchmarks.md)."""
+    end_states: bool = True
+    """Count the last observations of stored successes as important states too
+    (``learn.end_states``; not in the paper): a success ends where the task completed, and a
+    task completes only at a state where some symbol holds, so each is a subgoal state. They
+    are read from ``B_P`` when the run is evaluated and change nothing the learner does; they
+    count in the grounding accuracy, get symbols by agreement with the stored trajectories
+    (``ground.matching.extend``) and join the labeling function, but have no FF head (so
+    ``gstlo solve`` cannot go to them). False: only the rebuilt FSMs' important states (the
+    paper's method)."""
     reopen_incomplete: bool = True
     """Once every task's tree is closed, put back into the frontier (once) each node with fewer
     children than the task language's shape allows at its depth (``RebuiltFSM.incomplete_nodes``:

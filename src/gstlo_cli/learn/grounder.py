@@ -352,6 +352,15 @@ class Grounder:
     def losses(self) -> dict[str, float]:
         return dict(self._losses)
 
+    def end_states(self) -> list[Any]:
+        """``learn.end_states`` of the successes stored now, less those already in ``S_I``
+        (``config.end_states``; they change nothing the learner does)."""
+        from gstlo_cli.learn.end_states import end_states
+
+        return end_states(
+            list(self.positive), self.representation.embed, self.config.similarity, self._si_emb
+        )
+
     def embed(self, obs: np.ndarray) -> np.ndarray:
         """``f_theta(obs)``: unit vectors [N, d] (for the labeling function and evaluators)."""
         return self.representation.embed(np.asarray(obs, dtype=np.uint8))

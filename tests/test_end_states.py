@@ -1,0 +1,145 @@
+"""End states (``learn.end_states``) and their naming by agreement (``ground.matching.extend``).
+
+Hand-made trajectories for the parts; a tiny real Letter World run for the whole: every end
+state is a letter by the evaluator's truth, and end states change nothing the learner does.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+from typer.testing import CliRunner
+
+from gstlo_cli.cli.app import app
+from gstlo_cli.evaluate.rundir import read_jsonl
+from gstlo_cli.ground.matching import extend, last_symbols, match
+from gstlo_cli.learn.buffers import Trajectory
+from gstlo_cli.learn.end_states import end_states
+from gstlo_cli.learn.representation import Representation, RepresentationConfig
+from gstlo_cli.tl import compile_fsm
+from test_matching import tree
+
+SHAPE = (3, 3, 3)
+REP = Representation(SHAPE, RepresentationConfig(kind="pixels"))
+
+
+def image(cell: int, value: int = 200) -> np.ndarray:
+    img = np.full(SHAPE, 20, dtype=np.uint8)
+    img.reshape(-1, 3)[cell] = value
+    return img
+
+
+def traj(last: np.ndarray, success: bool, episode: int, task: int = 0) -> Trajectory:
+    obs = np.stack([image(0), image(4), last])
+    return Trajectory(
+        obs=obs,
+        actions=np.zeros(2, dtype=np.int64),
+        success=success,
+        task=task,
+        node="v0",
+        cond_index=0,
+        episode_id=episode,
+    )
+
+
+def test_end_states_are_where_successes_end_grouped_and_counted():
+    a, b, c = image(2), image(6), image(8)
+    trajs = [
+        traj(a, True, 0),
+        traj(b, True, 1, task=1),
+        traj(a, True, 2),
+        traj(c, False, 3),  # a failure ends anywhere: not an end state
+        traj(a, True, 5, task=1),
+    ]
+    ends = end_states(trajs, REP.embed, 0.9)
+    assert [e.successes for e in ends] == [3, 1]
+    assert np.array_equal(ends[0].obs, a) and np.array_equal(ends[1].obs, b)
+    assert ends[0].tasks == (0, 1) and ends[1].tasks == (1,)
+    assert (ends[0].episode_id, ends[0].t) == (5, 2)  # the latest success ending there
+    np.testing.assert_allclose(ends[0].embedding, REP.embed(a[None])[0], atol=1e-6)
+    # an end state similar to a state of S_I is that state
+    assert [e.successes for e in end_states(trajs, REP.embed, 0.9, REP.embed(a[None]))] == [1]
+    # a slightly different image of the same state joins its group
+    near = a.copy()
+    near[0, 0, 0] += 3
+    merged = end_states([*trajs, traj(near, True, 7)], REP.embed, 0.9)
+    assert [e.successes for e in merged] == [4, 1]
+    assert end_states([traj(c, False, 0)], REP.embed, 0.9) == []
+
+
+def test_last_symbols_are_those_that_end_a_word():
+    assert last_symbols(compile_fsm("d&(b;c&f;a)&(e|g)")) == {"d", "a", "e", "g"}
+    assert last_symbols(compile_fsm("a;b")) == {"b"}
+
+
+def test_an_end_state_is_named_by_agreement_with_the_runs():
+    fsm = compile_fsm("a;b")
+    m = match([tree([("v0", "n1s0")], [], frontier={"n1s0"})], [fsm])
+    assert m.labelings == [{0: "a"}]
+    runs = [
+        ([[], [0], [], [1]], True),
+        ([[], [0], [1]], True),
+        ([[], [1], [0], []], False),  # b before a: no completion
+        ([[], [0], []], False),
+    ]
+    out = extend(m, [1], {1: (0,)}, [fsm], [runs])
+    assert out.labelings == [{0: "a", 1: "b"}] and out.scores == [1.0]
+    assert out.named() == {"a": 0, "b": 1}
+    assert m.labelings == [{0: "a"}]  # the trees' matching is left as it was
+    # over budget: nothing is named, and the matching says it was cut short
+    cut = extend(m, [1], {1: (0,)}, [fsm], [runs], budget=1)
+    assert cut.truncated and cut.labelings == [{0: "a"}]
+
+
+def test_end_states_the_runs_cannot_tell_apart_stay_candidates():
+    fsm = compile_fsm("a|b")
+    m = match([tree([], [], frontier={"v0"})], [fsm])
+    runs = [([[], [0]], True), ([[], [1]], True), ([[], []], False)]
+    out = extend(m, [0, 1], {0: (0,), 1: (0,)}, [fsm], [runs])
+    assert sorted(map(sorted, (lab.items() for lab in out.labelings))) == [
+        [(0, "a"), (1, "b")],
+        [(0, "b"), (1, "a")],
+    ]
+    assert out.named() == {} and out.candidates() == {"a": [0, 1], "b": [0, 1]}
+
+
+runner = CliRunner()
+TINY = ["--size", "5", "--letters", "2", "--envs", "4", "--max-steps", "30"]
+FAST = (
+    'exploration = "random"\nmetrics_every = 500\n'
+    "[representation]\nwarmup_steps = 10\nbatch_size = 32\n"
+    "[importance]\nsteps_per_round = 5\nmax_trajectories = 16\n"
+    "[ff]\nupdates_per_round = 2\nbatch_size = 64\n"
+)
+# Metrics that end states change (the rest is the learner's and must not change).
+JUDGED = {"accuracy", "naming_accuracy", "end_states", "labelings_fitting", "named", "wall_seconds"}
+
+
+def test_a_real_run_s_end_states_are_letters_and_change_no_learning(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    summaries, metrics = {}, {}
+    for flag in ("true", "false"):
+        config = tmp_path / f"{flag}.toml"
+        config.write_text(f"end_states = {flag}\n" + FAST)
+        out = tmp_path / flag
+        result = runner.invoke(
+            app,
+            ["ground", "--task", "a|b", *TINY, "--steps", "1500", "--config", str(config),
+             "--out", str(out), "--json", "--seed", "3"],
+        )  # fmt: skip
+        assert result.exit_code in (0, 1), result.output
+        summaries[flag] = json.loads(result.stdout)
+        metrics[flag] = read_jsonl(out / "metrics.jsonl")
+    on, off = summaries["true"], summaries["false"]
+    ends = [r for r in on["important_state_table"] if r["kind"] == "end"]
+    assert not [r for r in off["important_state_table"] if r["kind"] == "end"]
+    # the learner found none of these itself (it was this short), so they are new, and each
+    # is a letter by the evaluator's truth
+    assert ends, on["important_state_table"]
+    assert all(r["symbols_true"] and r["successes"] >= 1 for r in ends)
+    assert on["accuracy"] >= off["accuracy"]
+    assert [{k: v for k, v in r.items() if k not in JUDGED} for r in metrics["true"]] == [
+        {k: v for k, v in r.items() if k not in JUDGED} for r in metrics["false"]
+    ]
+    assert on["important_states"] == off["important_states"]
