@@ -154,6 +154,10 @@ def panels_at_budget(out: Path) -> dict:
             "runs": stats["runs"],
             "accuracy_mean_at_budget": stats["accuracy"][last]["mean"],
             "accuracy_std_at_budget": stats["accuracy"][last]["std"],
+            # without end states (LearnerConfig.end_states): the rebuilt FSMs' states only
+            "accuracy_rebuilt_mean_at_budget": (stats.get("accuracy_rebuilt") or {})
+            .get(last, {})
+            .get("mean"),
             "naming_accuracy_mean_at_budget": stats["naming_accuracy"][last]["mean"],
             "success_rate_mean_at_budget": stats["success_rate"][last]["mean"],
             "budget": int(last),

@@ -75,8 +75,10 @@ def test_aggregation_of_hand_made_metric_files(tmp_path):
     table = (tmp_path / "results.md").read_text()
     assert "| tiny | gstlo | 2 | 0.50 ± 0.00 | 0.75 ± 0.25 |" in table
     assert "| tiny | naive-ppo | 1 | - | - |" in table
-    for metric in ex.METRICS:
+    for metric in ("accuracy", "naming_accuracy", "success_rate"):
         assert (tmp_path / f"{metric}.png").read_bytes()[:4] == b"\x89PNG"
+    # no run here reports accuracy_rebuilt (end states, 2026-12-18): no figure of it
+    assert "accuracy_rebuilt" in ex.METRICS and not (tmp_path / "accuracy_rebuilt.png").exists()
     summary = json.loads((tmp_path / "results.json").read_text())
     assert summary["table"]["tiny"]["gstlo"]["accuracy"]["100"]["mean"] == pytest.approx(0.75)
 

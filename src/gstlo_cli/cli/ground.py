@@ -262,6 +262,7 @@ def _run_with_progress(session, quiet: bool):
 def _json_summary(summary: dict[str, Any]) -> dict[str, Any]:
     keys = (
         "accuracy",
+        "accuracy_rebuilt",
         "naming_accuracy",
         "consistency",
         "env_steps",
@@ -274,6 +275,7 @@ def _json_summary(summary: dict[str, Any]) -> dict[str, Any]:
         "rebuilt_complete",
         "matching_erased",
         "important_states",
+        "end_states",
         "important_state_table",
         "tasks",
         "env",
@@ -338,8 +340,15 @@ def _print_result(session, summary: dict[str, Any]) -> None:
         )
     console.print(labels)
     consistency = summary.get("consistency")
+    ends = summary.get("end_states") or 0
     console.print(
-        f"accuracy {summary['accuracy']:.2f}  naming accuracy {summary['naming_accuracy']:.2f}  "
+        f"accuracy {summary['accuracy']:.2f}"
+        + (
+            f" (rebuilt FSMs {summary['accuracy_rebuilt']:.2f}, with {ends} end states)"
+            if ends
+            else ""
+        )
+        + f"  naming accuracy {summary['naming_accuracy']:.2f}  "
         f"consistency {'-' if consistency is None else f'{consistency:.2f}'}  "
         f"env steps {summary['env_steps']:,}  wall {summary['wall_seconds']:.0f} s  "
         f"run {summary['run_dir']}"

@@ -43,9 +43,10 @@ from typing import Any
 
 import numpy as np
 
-METRICS = ("accuracy", "naming_accuracy", "success_rate")
+METRICS = ("accuracy", "accuracy_rebuilt", "naming_accuracy", "success_rate")
 METRIC_TITLES = {
     "accuracy": "grounding accuracy",
+    "accuracy_rebuilt": "grounding accuracy, rebuilt FSMs only",
     "naming_accuracy": "naming accuracy",
     "success_rate": "success rate",
 }

@@ -271,12 +271,15 @@ class Session:
         candidates = matching.candidates()
         all_symbols = tuple(sorted(set(self.job_symbols())))
         accuracy = grounding_accuracy(all_symbols, list(truth.values()))
+        # The same without end states: the important states of the rebuilt FSMs (the paper's).
+        rebuilt_accuracy = grounding_accuracy(all_symbols, [truth[i] for i in range(n)])
         naming = naming_accuracy(matching, truth) if matching.fits else 0.0
         named = matching.named()
         result: dict[str, Any] = {
             "env_steps": g.env_steps,
             "episodes": g.episodes,
             "accuracy": accuracy,
+            "accuracy_rebuilt": rebuilt_accuracy,
             "naming_accuracy": naming,
             "success_rate": g.success_rate,
             "important_states": len(g.S_I),
@@ -476,6 +479,7 @@ _METRIC_KEYS = (
     "env_steps",
     "episodes",
     "accuracy",
+    "accuracy_rebuilt",
     "naming_accuracy",
     "success_rate",
     "important_states",
