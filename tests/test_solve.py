@@ -303,8 +303,8 @@ def test_bad_options_exit_2(tiny_run) -> None:
         assert result.exit_code == 2, (args, result.output)
 
 
-def test_a_symbol_named_by_an_end_state_alone_is_refused_with_why(tiny_run, tmp_path) -> None:
-    """End states (``learn.end_states``) join the labeling after ``S_I`` without FF heads."""
+def test_a_symbol_named_by_a_proven_state_alone_is_refused_with_why(tiny_run, tmp_path) -> None:
+    """Proven states (``learn.proven``) join the labeling after ``S_I`` without FF heads."""
     import shutil
 
     from gstlo_cli.ground.labeling import LabelingFunction
@@ -312,7 +312,7 @@ def test_a_symbol_named_by_an_end_state_alone_is_refused_with_why(tiny_run, tmp_
     run = tmp_path / "ends"
     shutil.copytree(tiny_run, run)
     fn = LabelingFunction.load(run / "labeling.pt")
-    # S_I holds a and b; c's state is an end state after them (index 2), with no FF head
+    # S_I holds a and b; c is a proven state after them (index 2), with no FF head
     fn = LabelingFunction(
         fn.representation,
         fn.state_embeddings,
@@ -325,7 +325,7 @@ def test_a_symbol_named_by_an_end_state_alone_is_refused_with_why(tiny_run, tmp_
     assert LabelingFunction.load(run / "labeling.pt").headed == 2
     result = runner.invoke(app, ["solve", str(run), "--task", "a;c", "--json"])
     assert result.exit_code == 1
-    assert "c (named by end state 2, which no FF head leads to)" in result.stderr
+    assert "c (named by proven state 2, which no FF head leads to)" in result.stderr
     result = runner.invoke(app, ["solve", str(run), "--task", "a;b", "--episodes", "4", "--json"])
     assert result.exit_code == 0, result.output
     assert json.loads(result.stdout)["grounded"] == {"a": 0, "b": 1}

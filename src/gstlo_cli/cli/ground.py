@@ -275,7 +275,7 @@ def _json_summary(summary: dict[str, Any]) -> dict[str, Any]:
         "rebuilt_complete",
         "matching_erased",
         "important_states",
-        "end_states",
+        "proven_states",
         "important_state_table",
         "tasks",
         "env",
@@ -340,11 +340,11 @@ def _print_result(session, summary: dict[str, Any]) -> None:
         )
     console.print(labels)
     consistency = summary.get("consistency")
-    ends = summary.get("end_states") or 0
+    ends = summary.get("proven_states") or 0
     console.print(
         f"accuracy {summary['accuracy']:.2f}"
         + (
-            f" (rebuilt FSMs {summary['accuracy_rebuilt']:.2f}, with {ends} end states)"
+            f" (rebuilt FSMs {summary['accuracy_rebuilt']:.2f}, with {ends} proven states)"
             if ends
             else ""
         )

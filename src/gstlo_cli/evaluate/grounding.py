@@ -152,8 +152,8 @@ class Session:
     def labeling_function(
         self, labeling: dict[int, str], candidates: dict[str, list[int]], ends: Sequence[Any] = ()
     ):
-        """The labeling function over ``S_I`` and then the end states ``ends`` (indices
-        ``len(S_I)`` on; ``learn.end_states``)."""
+        """The labeling function over ``S_I`` and then the proven states ``ends`` (indices
+        ``len(S_I)`` on; ``learn.proven``)."""
         from gstlo_cli.ground.labeling import LabelingFunction
 
         states = self.grounder.important_states
@@ -172,12 +172,25 @@ class Session:
             headed=len(states),
         )
 
-    def end_states(self) -> list[Any]:
-        """The run's end states now (``LearnerConfig.end_states``; empty when it is off)."""
-        return self.grounder.end_states() if self.config.end_states else []
+    def proven_states(self) -> list[Any]:
+        """The run's proven states now (``learn.proven``; ``LearnerConfig.end_states`` and
+        ``necessary_states``)."""
+        return self.grounder.proven_states()
+
+    def _proven_symbols(self, ends: Sequence[Any]) -> dict[int, frozenset[str]]:
+        """Important-state index of each proven state -> the symbols it may be."""
+        from gstlo_cli.ground.matching import last_symbols, necessary_symbols
+
+        fsms = self.grounder.task_fsms
+        rule = {"end": last_symbols, "necessary": necessary_symbols}
+        n = len(self.grounder.S_I)
+        return {
+            n + j: frozenset.intersection(*(rule[e.kind](fsms[k]) for k in e.tasks))
+            for j, e in enumerate(ends)
+        }
 
     def _where(self, index: int, ends: Sequence[Any]) -> tuple[int, int] | None:
-        """The evaluator's position of important state ``index`` (end states after ``S_I``)."""
+        """The evaluator's position of important state ``index`` (proven states after ``S_I``)."""
         n = len(self.grounder.S_I)
         if index < n:
             return self.recorder.position_of_important(index)
@@ -244,7 +257,7 @@ class Session:
             matching = match(rebuilt, g.task_fsms)
             self._matching_cache = (key, matching)
         truth = {i: self.recorder.truth_of_important(i) for i in range(len(g.S_I))}
-        ends = self.end_states()
+        ends = self.proven_states()
         n = len(g.S_I)
         truth |= {n + j: self._truth_of_end(e) for j, e in enumerate(ends)}
         consistency = None
@@ -257,13 +270,7 @@ class Session:
                 rank(matching, g.task_fsms, trajectories)
             if ends:
                 # Named by agreement, into a new Matching (the cached one stays the trees').
-                matching = extend(
-                    matching,
-                    list(range(n, n + len(ends))),
-                    {n + j: e.tasks for j, e in enumerate(ends)},
-                    g.task_fsms,
-                    trajectories,
-                )
+                matching = extend(matching, self._proven_symbols(ends), g.task_fsms, trajectories)
             consistency = max(matching.scores) if matching.scores else None
         if full:
             self._ends = ends  # what write_outputs saves with this summary
@@ -271,7 +278,7 @@ class Session:
         candidates = matching.candidates()
         all_symbols = tuple(sorted(set(self.job_symbols())))
         accuracy = grounding_accuracy(all_symbols, list(truth.values()))
-        # The same without end states: the important states of the rebuilt FSMs (the paper's).
+        # The same without proven states: the important states of the rebuilt FSMs (the paper's).
         rebuilt_accuracy = grounding_accuracy(all_symbols, [truth[i] for i in range(n)])
         naming = naming_accuracy(matching, truth) if matching.fits else 0.0
         named = matching.named()
@@ -283,7 +290,7 @@ class Session:
             "naming_accuracy": naming,
             "success_rate": g.success_rate,
             "important_states": len(g.S_I),
-            "end_states": len(ends),
+            "proven_states": len(ends),
             "labelings_fitting": len(matching.labelings),
             "matching_exact": matching.exact,
             "matching_approximate": matching.approximate,
@@ -303,7 +310,7 @@ class Session:
         result["important_state_table"] = [
             {
                 "index": i,
-                "kind": "S_I" if i < n else "end",
+                "kind": "S_I" if i < n else ends[i - n].kind,
                 "symbols_true": sorted(truth[i]),
                 "position": self._where(i, ends),
                 "where": self._describe(self._where(i, ends)),
@@ -334,11 +341,12 @@ class Session:
         return describe(tuple(pos)) if describe is not None else str(tuple(pos))
 
     def _label_row(self, symbol, named, candidates, best, truth, ends=()) -> dict[str, Any]:
+        n = len(self.grounder.S_I)
         if symbol in named:
             state = named[symbol]
             return {
                 "state": state,
-                "kind": "S_I" if state < len(self.grounder.S_I) else "end",
+                "kind": "S_I" if state < n else ends[state - n].kind,
                 "candidates": [state],
                 "where": self._describe(self._where(state, ends)),
                 "correct": symbol in truth.get(state, ()),
@@ -483,7 +491,7 @@ _METRIC_KEYS = (
     "naming_accuracy",
     "success_rate",
     "important_states",
-    "end_states",
+    "proven_states",
     "labelings_fitting",
     "named",
     "symbols",

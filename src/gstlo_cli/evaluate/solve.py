@@ -268,7 +268,7 @@ class Solver:
         cands = getattr(self.labeling, "candidates", {}) or {}
         headed = getattr(self.labeling, "headed", len(self.labeling.state_embeddings))
         for index, symbol in sorted(self.labeling.symbols.items()):
-            if index >= headed:  # an end state: no FF head leads there
+            if index >= headed:  # a proven state: no FF head leads there
                 continue
             if not self.allow_ambiguous and len(cands.get(symbol, [index])) > 1:
                 continue
@@ -276,8 +276,8 @@ class Solver:
         return out
 
     @property
-    def end_named(self) -> dict[str, int]:
-        """Symbols named only by an end state (``learn.end_states``), which no FF head reaches."""
+    def proven_named(self) -> dict[str, int]:
+        """Symbols named only by a proven state (``learn.proven``), which no FF head reaches."""
         headed = getattr(self.labeling, "headed", len(self.labeling.state_embeddings))
         return {s: int(i) for i, s in self.labeling.symbols.items() if i >= headed}
 
@@ -310,12 +310,12 @@ class Solver:
         missing = [s for s in used if s not in grounded]
         if missing:
             parts = []
-            end_named = self.end_named
+            proven_named = self.proven_named
             for s in missing:
                 cands = self.ambiguous.get(s)
-                if s in end_named:
+                if s in proven_named:
                     parts.append(
-                        f"{s} (named by end state {end_named[s]}, which no FF head leads to)"
+                        f"{s} (named by proven state {proven_named[s]}, which no FF head leads to)"
                     )
                 elif cands and s in self.labeling.symbols.values():
                     parts.append(

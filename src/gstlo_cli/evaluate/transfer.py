@@ -37,7 +37,7 @@ class TransferError(ValueError):
 
 
 def grounded_symbols(root: Path) -> dict[str, int]:
-    """symbol -> important-state index of a finished run, named unambiguously (end states,
+    """symbol -> important-state index of a finished run, named unambiguously (proven states,
     which have no FF head, are left out: the new run grounds them afresh)."""
     data = read_json(Path(root) / "labeling.json", "labeling")
     rows = data.get("symbols", {})

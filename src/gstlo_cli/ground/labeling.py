@@ -43,7 +43,7 @@ class LabelingFunction:
         n = len(self.state_embeddings)
         self.headed = n if headed is None else int(headed)
         """The first ``headed`` states are ``S_I`` (each with an FF head); the rest are end
-        states (``learn.end_states``), which the FF heads cannot lead to."""
+        proven states (``learn.proven``), which the FF heads cannot lead to."""
         if not 0 <= self.headed <= n:
             raise LabelingError(f"labeling has {self.headed} headed states of only {n}")
         bad = [k for k in self.symbols if not 0 <= k < n]

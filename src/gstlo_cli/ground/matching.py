@@ -692,7 +692,7 @@ def node_correspondence(
     return out
 
 
-#: Agreement evaluations ``extend`` may spend naming end states, over all base labelings.
+#: Agreement evaluations ``extend`` may spend naming proven states, over all base labelings.
 EXTEND_BUDGET = 20_000
 
 
@@ -702,33 +702,43 @@ def last_symbols(formula_fsm: nx.DiGraph) -> frozenset[str]:
     return frozenset(formula_fsm.nodes[u]["symbol"] for u in formula_fsm.predecessors(end))
 
 
+def necessary_symbols(formula_fsm: nx.DiGraph) -> frozenset[str]:
+    """The symbols on every path v0 -> vT: every word of the task holds them."""
+    start, end = initial_node(formula_fsm), accepting_node(formula_fsm)
+    out = set()
+    for symbol in symbols_of(formula_fsm):
+        keep = [n for n, d in formula_fsm.nodes(data=True) if d.get("symbol") != symbol]
+        if not nx.has_path(formula_fsm.subgraph(keep), start, end):
+            out.add(symbol)
+    return frozenset(out)
+
+
 def extend(
     matching: Matching,
-    extras: Sequence[int],
-    tasks_of: Mapping[int, Collection[int]],
+    allowed: Mapping[int, Collection[str]],
     task_fsms: Sequence[nx.DiGraph],
     trajectories_per_task: Sequence[Sequence[tuple[Sequence[Iterable[int]], bool]]],
     budget: int = EXTEND_BUDGET,
 ) -> Matching:
-    """Name the end states ``extras`` (``learn.end_states``: important-state indices that no
-    rebuilt FSM holds) by agreement with the stored trajectories (DESIGN.md 6: "use it to rank
-    candidates").
+    """Name the proven states ``allowed`` holds (``learn.proven``: important-state indices
+    that no rebuilt FSM holds, each with the symbols it may be) by agreement with the stored
+    trajectories (DESIGN.md 6: "use it to rank candidates").
 
-    An end state ended stored successes of the tasks ``tasks_of[x]``, so its symbol is one
-    that can end a word of each of them (``last_symbols``). For every fitting labeling (the
-    empty one when none fits), each extra gets one of those symbols that the labeling leaves
-    unnamed, or none, one-to-one; every such extension is scored with ``rank``'s agreement, and
-    the labeling is kept with each of its best-scoring extensions (ties kept: an end state
-    whose symbol the runs cannot tell stays a candidate of several symbols, or of none, and is
-    not named). The agreement is that of the extended labeling itself, so a symbol that no
-    extension can name (it never ends a word, and the trees missed it) keeps it below 1.
+    An end state ended stored successes of some tasks, so its symbol can end a word of each of
+    them (``last_symbols``); a necessary state is one of its task's ``necessary_symbols``; the
+    caller says which. For every fitting labeling (the empty one when none fits), each proven
+    state gets one of its symbols that the labeling leaves unnamed, or none, one-to-one; every
+    such extension is scored with ``rank``'s agreement, and the labeling is kept with each of
+    its best-scoring extensions (ties kept: a state whose symbol the runs cannot tell stays a
+    candidate of several symbols, or of none, and is not named). The agreement is that of the
+    extended labeling itself, so a symbol that nothing names keeps it below 1.
 
     When the extensions of all labelings would take more than ``budget`` evaluations, nothing
     is extended and ``Matching.truncated`` is set.
     """
     import itertools
 
-    extras = [int(x) for x in extras]
+    extras = sorted(int(x) for x in allowed)
     if not extras:
         return matching
     compiled = [
@@ -736,11 +746,7 @@ def extend(
         for fsm, trajs in zip(task_fsms, trajectories_per_task, strict=True)
         if trajs
     ]
-    ends = [last_symbols(fsm) for fsm in task_fsms]
-    allowed = {
-        x: frozenset.intersection(*[ends[k] for k in tasks_of[x]]) if tasks_of[x] else frozenset()
-        for x in extras
-    }
+    allowed = {int(x): frozenset(v) for x, v in allowed.items()}
     bases = matching.labelings or [{}]
 
     def options(base: Mapping[int, str]) -> list[list[str | None]]:

@@ -233,13 +233,17 @@ class LearnerConfig(ConfigFile):
     shown, so it is off (docs/benchmarks.md)."""
     end_states: bool = True
     """Count the last observations of stored successes as important states too
-    (``learn.end_states``; not in the paper): a success ends where the task completed, and a
-    task completes only at a state where some symbol holds, so each is a subgoal state. They
-    are read from ``B_P`` when the run is evaluated and change nothing the learner does; they
-    count in the grounding accuracy, get symbols by agreement with the stored trajectories
-    (``ground.matching.extend``) and join the labeling function, but have no FF head (so
-    ``gstlo solve`` cannot go to them). False: only the rebuilt FSMs' important states (the
-    paper's method)."""
+    (``learn.proven``; not in the paper): a success ends where the task completed, and a task
+    completes only at a state where some symbol holds. Like ``necessary_states``, they are read
+    from ``B_P`` when the run is evaluated and change nothing the learner does; they count in
+    the grounding accuracy (``accuracy_rebuilt`` leaves them out), get symbols by agreement
+    with the stored trajectories (``ground.matching.extend``) and join the labeling function,
+    but have no FF head (so ``gstlo solve`` cannot go to them). False (with
+    ``necessary_states`` false): only the rebuilt FSMs' important states, the paper's method."""
+    necessary_states: bool = True
+    """Count as important states too the observations that every stored success of a task
+    visits, when there are no more of them than the task has symbols that every word holds
+    (``learn.proven``; not in the paper); see ``end_states``."""
     reopen_incomplete: bool = True
     """Once every task's tree is closed, put back into the frontier (once) each node with fewer
     children than the task language's shape allows at its depth (``RebuiltFSM.incomplete_nodes``:

@@ -352,14 +352,23 @@ class Grounder:
     def losses(self) -> dict[str, float]:
         return dict(self._losses)
 
-    def end_states(self) -> list[Any]:
-        """``learn.end_states`` of the successes stored now, less those already in ``S_I``
-        (``config.end_states``; they change nothing the learner does)."""
-        from gstlo_cli.learn.end_states import end_states
+    def proven_states(self) -> list[Any]:
+        """``learn.proven``: the end states (``config.end_states``) and then the necessary
+        states (``config.necessary_states``) of the successes stored now, less those already
+        in ``S_I``. They change nothing the learner does."""
+        from gstlo_cli.ground.matching import necessary_symbols
+        from gstlo_cli.learn.proven import end_states, necessary_states
 
-        return end_states(
-            list(self.positive), self.representation.embed, self.config.similarity, self._si_emb
-        )
+        cfg = self.config
+        wins = list(self.positive)
+        embed = self.representation.embed
+        out = end_states(wins, embed, cfg.similarity, self._si_emb) if cfg.end_states else []
+        if cfg.necessary_states:
+            for k, fsm in enumerate(self.task_fsms):
+                known = np.concatenate([self._si_emb, *(p.embedding[None] for p in out)])
+                n = len(necessary_symbols(fsm))
+                out += necessary_states(wins, k, n, embed, cfg.similarity, known)
+        return out
 
     def embed(self, obs: np.ndarray) -> np.ndarray:
         """``f_theta(obs)``: unit vectors [N, d] (for the labeling function and evaluators)."""

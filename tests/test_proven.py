@@ -1,7 +1,7 @@
-"""End states (``learn.end_states``) and their naming by agreement (``ground.matching.extend``).
+"""Proven states (``learn.proven``) and their naming by agreement (``ground.matching.extend``).
 
-Hand-made trajectories for the parts; a tiny real Letter World run for the whole: every end
-state is a letter by the evaluator's truth, and end states change nothing the learner does.
+Hand-made trajectories for the parts; a tiny real Letter World run for the whole: every proven
+state is a letter by the evaluator's truth, and proven states change nothing the learner does.
 """
 
 from __future__ import annotations
@@ -13,9 +13,9 @@ from typer.testing import CliRunner
 
 from gstlo_cli.cli.app import app
 from gstlo_cli.evaluate.rundir import read_jsonl
-from gstlo_cli.ground.matching import extend, last_symbols, match
+from gstlo_cli.ground.matching import extend, last_symbols, match, necessary_symbols
 from gstlo_cli.learn.buffers import Trajectory
-from gstlo_cli.learn.end_states import end_states
+from gstlo_cli.learn.proven import end_states, necessary_states
 from gstlo_cli.learn.representation import Representation, RepresentationConfig
 from gstlo_cli.tl import compile_fsm
 from test_matching import tree
@@ -30,8 +30,8 @@ def image(cell: int, value: int = 200) -> np.ndarray:
     return img
 
 
-def traj(last: np.ndarray, success: bool, episode: int, task: int = 0) -> Trajectory:
-    obs = np.stack([image(0), image(4), last])
+def traj(last: np.ndarray, success: bool, episode: int, task: int = 0, via=(0, 4)) -> Trajectory:
+    obs = np.stack([*(image(c) for c in via), last])
     return Trajectory(
         obs=obs,
         actions=np.zeros(2, dtype=np.int64),
@@ -55,6 +55,7 @@ def test_end_states_are_where_successes_end_grouped_and_counted():
     ends = end_states(trajs, REP.embed, 0.9)
     assert [e.successes for e in ends] == [3, 1]
     assert np.array_equal(ends[0].obs, a) and np.array_equal(ends[1].obs, b)
+    assert {e.kind for e in ends} == {"end"}
     assert ends[0].tasks == (0, 1) and ends[1].tasks == (1,)
     assert (ends[0].episode_id, ends[0].t) == (5, 2)  # the latest success ending there
     np.testing.assert_allclose(ends[0].embedding, REP.embed(a[None])[0], atol=1e-6)
@@ -68,9 +69,40 @@ def test_end_states_are_where_successes_end_grouped_and_counted():
     assert end_states([traj(c, False, 0)], REP.embed, 0.9) == []
 
 
-def test_last_symbols_are_those_that_end_a_word():
+def test_last_and_necessary_symbols_of_a_task():
     assert last_symbols(compile_fsm("d&(b;c&f;a)&(e|g)")) == {"d", "a", "e", "g"}
     assert last_symbols(compile_fsm("a;b")) == {"b"}
+    assert necessary_symbols(compile_fsm("d&(b;c&f;a)&(e|g)")) == {"a", "b", "c", "d", "f"}
+    assert necessary_symbols(compile_fsm("(f|a|d)&(b|g|c;e)")) == {"e"}  # (b|g|c);e
+    assert necessary_symbols(compile_fsm("a|b;c")) == {"c"}
+    assert necessary_symbols(compile_fsm("a|(b;c)")) == set()
+    assert necessary_symbols(compile_fsm("c&((e;d)|(a;g))&(b;f)")) == {"b", "c", "f"}
+
+
+def test_necessary_states_are_what_every_success_visits_when_few_enough():
+    a, b = image(2), image(6)
+    wins = [
+        traj(b, True, 0, via=(0, 4)),
+        traj(b, True, 1, via=(8, 4)),
+        traj(b, True, 2, via=(4, 1)),
+        traj(a, False, 3, via=(5, 7)),  # a failure takes no part
+        traj(b, True, 4, task=1, via=(3, 5)),  # nor does another task's success
+    ]
+    # task 0: its successes all visit image(4) and end at b
+    found = necessary_states(wins, 0, 2, REP.embed, 0.9)
+    assert sorted([int(np.argmax(p.obs.reshape(-1, 3)[:, 0])) for p in found]) == [
+        4,
+        6,
+    ]  # the bright cell of each image
+    assert all(p.kind == "necessary" and p.tasks == (0,) and p.successes == 3 for p in found)
+    assert all(np.array_equal(wins[2].obs[p.t], p.obs) for p in found)  # the latest success
+    assert wins[2].episode_id == found[0].episode_id
+    # more common observations than necessary symbols: nothing is proven
+    assert necessary_states(wins, 0, 1, REP.embed, 0.9) == []
+    assert necessary_states(wins, 0, 0, REP.embed, 0.9) == []
+    # a known state is left out after the count
+    known = REP.embed(b[None])
+    assert [p.t for p in necessary_states(wins, 0, 2, REP.embed, 0.9, known)] == [0]
 
 
 def test_an_end_state_is_named_by_agreement_with_the_runs():
@@ -83,12 +115,12 @@ def test_an_end_state_is_named_by_agreement_with_the_runs():
         ([[], [1], [0], []], False),  # b before a: no completion
         ([[], [0], []], False),
     ]
-    out = extend(m, [1], {1: (0,)}, [fsm], [runs])
+    out = extend(m, {1: last_symbols(fsm)}, [fsm], [runs])
     assert out.labelings == [{0: "a", 1: "b"}] and out.scores == [1.0]
     assert out.named() == {"a": 0, "b": 1}
     assert m.labelings == [{0: "a"}]  # the trees' matching is left as it was
     # over budget: nothing is named, and the matching says it was cut short
-    cut = extend(m, [1], {1: (0,)}, [fsm], [runs], budget=1)
+    cut = extend(m, {1: {"b"}}, [fsm], [runs], budget=1)
     assert cut.truncated and cut.labelings == [{0: "a"}]
 
 
@@ -96,7 +128,7 @@ def test_end_states_the_runs_cannot_tell_apart_stay_candidates():
     fsm = compile_fsm("a|b")
     m = match([tree([], [], frontier={"v0"})], [fsm])
     runs = [([[], [0]], True), ([[], [1]], True), ([[], []], False)]
-    out = extend(m, [0, 1], {0: (0,), 1: (0,)}, [fsm], [runs])
+    out = extend(m, {0: {"a", "b"}, 1: {"a", "b"}}, [fsm], [runs])
     assert sorted(map(sorted, (lab.items() for lab in out.labelings))) == [
         [(0, "a"), (1, "b")],
         [(0, "b"), (1, "a")],
@@ -113,15 +145,17 @@ FAST = (
     "[ff]\nupdates_per_round = 2\nbatch_size = 64\n"
 )
 # Metrics that end states change (the rest is the learner's and must not change).
-JUDGED = {"accuracy", "naming_accuracy", "end_states", "labelings_fitting", "named", "wall_seconds"}
+JUDGED = {"accuracy", "naming_accuracy", "proven_states", "labelings_fitting", "named"} | {
+    "wall_seconds"
+}
 
 
-def test_a_real_run_s_end_states_are_letters_and_change_no_learning(tmp_path, monkeypatch):
+def test_a_real_run_s_proven_states_are_letters_and_change_no_learning(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     summaries, metrics = {}, {}
     for flag in ("true", "false"):
         config = tmp_path / f"{flag}.toml"
-        config.write_text(f"end_states = {flag}\n" + FAST)
+        config.write_text(f"end_states = {flag}\nnecessary_states = {flag}\n" + FAST)
         out = tmp_path / flag
         result = runner.invoke(
             app,
@@ -132,8 +166,8 @@ def test_a_real_run_s_end_states_are_letters_and_change_no_learning(tmp_path, mo
         summaries[flag] = json.loads(result.stdout)
         metrics[flag] = read_jsonl(out / "metrics.jsonl")
     on, off = summaries["true"], summaries["false"]
-    ends = [r for r in on["important_state_table"] if r["kind"] == "end"]
-    assert not [r for r in off["important_state_table"] if r["kind"] == "end"]
+    ends = [r for r in on["important_state_table"] if r["kind"] != "S_I"]
+    assert not [r for r in off["important_state_table"] if r["kind"] != "S_I"]
     # the learner found none of these itself (it was this short), so they are new, and each
     # is a letter by the evaluator's truth
     assert ends, on["important_state_table"]

@@ -1,0 +1,192 @@
+"""Proven states: observations that the success bits alone show to be subgoal states.
+
+Not in the paper. Two rules, each needing nothing but the stored observations, the success bit
+and the task formula, and each exact in a deterministic environment where a symbol holds at one
+observation:
+
+- **End states** (``end_states``). A success is an episode whose task completed exactly at its
+  last step, and a task's monitor moves only at a state where some symbol holds
+  (``tl.monitor``: a state with no labels changes nothing). So the last observation of every
+  success is a state where a symbol holds, one that can end a word of the task
+  (``ground.matching.last_symbols``: ``d``, ``a``, ``e`` or ``g`` of ``d&(b;c&f;a)&(e|g)``).
+- **Necessary states** (``necessary_states``). A symbol that every word of the task holds
+  (``ground.matching.necessary_symbols``: ``d``, ``b``, ``c``, ``f`` and ``a`` there) is visited
+  by every success, so its state is among the observations that every stored success of the task
+  visits. Other observations may be visited by all of them too (a doorway every route takes, or
+  by chance when the successes are few), so the rule takes them only when there are no more of
+  them than the task has necessary symbols: then, if each such symbol holds at one observation,
+  they are exactly those symbols' states.
+
+Which symbol each proven state is, the matching decides (``ground.matching.extend``, by agreement
+with the stored trajectories). Measured on the 30 final checkpoints of the 9 x 9 / 7-letter
+protocol and the 6 of Room (docs/benchmarks.md, "Proven states").
+
+Decisions:
+- Proven states are read from ``B_P`` when they are asked for (the evaluation at each metrics
+  step and at the end), not kept by the learner: they change nothing it learns (the
+  label-blindness and resume tests hold as they were), and a success dropped from ``B_P``
+  (oldest first) takes its evidence with it.
+- Grouping: exact duplicates first (``unique_rows``); then, most frequent first, an image joins
+  the first group whose representative's ``f_theta`` is at least ``similarity`` to its own (the
+  rule the labeling function uses), else it starts a group. End states group only the ``limit``
+  most frequent distinct final images (noisy pixels make every image distinct); necessary
+  states are read from the latest ``limit`` successes of each task, by exact images (an image
+  that differs in one pixel is another observation, so noise makes the rule find nothing rather
+  than something wrong).
+- A group similar to an important state already known (``S_I``, or an end state for the
+  necessary ones) is that state, not a new one.
+- Cost: both rules over the 12,071 successes stored at the end of a 1 M-step 9 x 9 run took
+  0.1 to 0.3 s (two other runs on the 2 cores), once per metrics line and once at the end.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from gstlo_cli.learn.buffers import Trajectory
+from gstlo_cli.learn.representation import unique_rows
+
+DEFAULT_LIMIT = 256
+NECESSARY_LIMIT = 500
+
+
+@dataclass
+class ProvenState:
+    """A group of observations that the stored successes show to be a subgoal state."""
+
+    kind: str
+    """``"end"`` or ``"necessary"`` (module docstring)."""
+    obs: np.ndarray
+    """uint8 [H, W, C]: the group's representative."""
+    embedding: np.ndarray
+    """float32 [d]: ``f_theta`` of ``obs`` now."""
+    episode_id: int
+    """The latest stored success that holds the representative (for the evaluator)."""
+    t: int
+    """Index of the representative in that episode's observations."""
+    tasks: tuple[int, ...]
+    """Tasks (indices in the grounder's list) whose stored successes show it."""
+    successes: int
+    """Stored successes that show it (end there; for a necessary state, all those read)."""
+
+
+def _group(z: np.ndarray, similarity: float) -> tuple[np.ndarray, list[int]]:
+    """Greedy grouping of unit rows in order: (group of each row, the rows that head groups)."""
+    group_of = np.full(len(z), -1, dtype=np.int64)
+    heads: list[int] = []
+    for i in range(len(z)):
+        if heads:
+            sims = z[heads] @ z[i]
+            best = int(np.argmax(sims))
+            if sims[best] >= similarity:
+                group_of[i] = best
+                continue
+        group_of[i] = len(heads)
+        heads.append(i)
+    return group_of, heads
+
+
+def _is_known(z: np.ndarray, known: np.ndarray | None, similarity: float) -> bool:
+    return known is not None and len(known) > 0 and float(np.max(known @ z)) >= similarity
+
+
+def end_states(
+    trajectories: Sequence[Trajectory],
+    embed: Callable[[np.ndarray], np.ndarray],
+    similarity: float,
+    known: np.ndarray | None = None,
+    limit: int = DEFAULT_LIMIT,
+) -> list[ProvenState]:
+    """The end states of the successes among ``trajectories``, most frequent first.
+
+    ``embed``: observations uint8 [N, H, W, C] -> unit rows float32 [N, d] (``f_theta``);
+    ``known``: float32 [K, d] embeddings of known important states; groups similar to one of
+    them are left out. Failures are ignored (they end at the time limit, anywhere).
+    """
+    wins = [tr for tr in trajectories if tr.success and len(tr.obs)]
+    if not wins:
+        return []
+    last = np.stack([tr.obs[-1] for tr in wins])
+    first, inverse = unique_rows(last)
+    counts = np.bincount(inverse, minlength=len(first))
+    order = np.argsort(-counts, kind="stable")[: max(1, int(limit))]
+    z = np.asarray(embed(last[first[order]]), dtype=np.float32)
+    group_of, heads = _group(z, similarity)
+    out = []
+    for g, h in enumerate(heads):
+        if _is_known(z[h], known, similarity):
+            continue
+        members = order[np.flatnonzero(group_of == g)]
+        rows = np.flatnonzero(np.isin(inverse, members))
+        rep_rows = np.flatnonzero(inverse == order[h])
+        latest = wins[int(rep_rows[np.argmax([wins[r].episode_id for r in rep_rows])])]
+        out.append(
+            ProvenState(
+                kind="end",
+                obs=last[first[order[h]]].copy(),
+                embedding=z[h].copy(),
+                episode_id=int(latest.episode_id),
+                t=len(latest.obs) - 1,
+                tasks=tuple(sorted({int(wins[r].task) for r in rows})),
+                successes=len(rows),
+            )
+        )
+    return out
+
+
+def necessary_states(
+    trajectories: Sequence[Trajectory],
+    task: int,
+    necessary: int,
+    embed: Callable[[np.ndarray], np.ndarray],
+    similarity: float,
+    known: np.ndarray | None = None,
+    limit: int = NECESSARY_LIMIT,
+) -> list[ProvenState]:
+    """The observations every stored success of ``task`` visits (its latest ``limit``
+    successes), grouped; none when there are more groups than ``necessary`` (the number of
+    symbols every word of the task holds) or no such symbol. Groups similar to ``known`` are
+    left out after the count."""
+    if necessary < 1:
+        return []
+    wins = sorted(
+        (tr for tr in trajectories if tr.success and tr.task == task and len(tr.obs)),
+        key=lambda tr: tr.episode_id,
+    )[-max(1, int(limit)) :]
+    if not wins:
+        return []
+    allobs = np.concatenate([tr.obs for tr in wins])
+    first, inverse = unique_rows(allobs)
+    offsets = np.concatenate([[0], np.cumsum([len(tr.obs) for tr in wins])])
+    common: set[int] | None = None
+    for j in range(len(wins)):
+        seen = set(inverse[offsets[j] : offsets[j + 1]].tolist())
+        common = seen if common is None else common & seen
+        if not common:
+            return []
+    ids = np.array(sorted(common), dtype=np.int64)
+    z = np.asarray(embed(allobs[first[ids]]), dtype=np.float32)
+    group_of, heads = _group(z, similarity)
+    if len(heads) > necessary:
+        return []
+    latest = wins[-1]
+    at = inverse[offsets[-2] : offsets[-1]]
+    out = []
+    for h in heads:
+        if _is_known(z[h], known, similarity):
+            continue
+        out.append(
+            ProvenState(
+                kind="necessary",
+                obs=allobs[first[ids[h]]].copy(),
+                embedding=z[h].copy(),
+                episode_id=int(latest.episode_id),
+                t=int(np.flatnonzero(at == ids[h])[0]),
+                tasks=(int(task),),
+                successes=len(wins),
+            )
+        )
+    return out
