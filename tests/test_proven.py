@@ -15,7 +15,7 @@ from gstlo_cli.cli.app import app
 from gstlo_cli.evaluate.rundir import read_jsonl
 from gstlo_cli.ground.matching import extend, last_symbols, match, necessary_symbols
 from gstlo_cli.learn.buffers import Trajectory
-from gstlo_cli.learn.proven import end_states, necessary_states
+from gstlo_cli.learn.proven import before_end_states, end_states, necessary_states
 from gstlo_cli.learn.representation import Representation, RepresentationConfig
 from gstlo_cli.tl import compile_fsm
 from test_matching import tree
@@ -77,6 +77,35 @@ def test_last_and_necessary_symbols_of_a_task():
     assert necessary_symbols(compile_fsm("a|b;c")) == {"c"}
     assert necessary_symbols(compile_fsm("a|(b;c)")) == set()
     assert necessary_symbols(compile_fsm("c&((e;d)|(a;g))&(b;f)")) == {"b", "c", "f"}
+
+
+def test_necessary_symbols_of_the_words_that_end_in_a_symbol():
+    fsm = compile_fsm("c&((e;d)|(a;g))&(b;f)")
+    assert necessary_symbols(fsm, ending="d") == {"b", "c", "d", "e", "f"}
+    assert necessary_symbols(fsm, ending="g") == {"a", "b", "c", "f", "g"}
+    assert necessary_symbols(fsm, ending="f") == {"b", "c", "f"}
+    assert necessary_symbols(fsm, ending="e") == set()  # no word ends in e
+    assert necessary_symbols(compile_fsm("a;b|c"), ending="b") == {"a", "b"}
+
+
+def test_before_end_states_are_what_the_successes_ending_there_visit():
+    a, b, c = image(2), image(6), image(8)
+    wins = [
+        traj(a, True, 0, via=(0, 4)),
+        traj(a, True, 1, via=(1, 4)),
+        traj(b, True, 2, via=(3, 5)),  # ends elsewhere: takes no part
+        traj(c, False, 3, via=(0, 4)),
+    ]
+    end = end_states(wins, REP.embed, 0.9)[0]
+    assert np.array_equal(end.obs, a)
+    found = before_end_states(wins, 0, end, 2, REP.embed, 0.9, REP.embed(a[None]))
+    assert [(p.kind, int(np.argmax(p.obs.reshape(-1, 3)[:, 0])), p.successes) for p in found] == [
+        ("before_end", 4, 2)
+    ]
+    assert np.array_equal(wins[1].obs[found[0].t], found[0].obs)
+    # the end state itself counts towards the bound: two groups, a bound of 1 proves nothing
+    assert before_end_states(wins, 0, end, 1, REP.embed, 0.9) == []
+    assert before_end_states(wins, 1, end, 2, REP.embed, 0.9) == []  # no success of task 1
 
 
 def test_necessary_states_are_what_every_success_visits_when_few_enough():
@@ -172,6 +201,8 @@ def test_a_real_run_s_proven_states_are_letters_and_change_no_learning(tmp_path,
     # is a letter by the evaluator's truth
     assert ends, on["important_state_table"]
     assert all(r["symbols_true"] and r["successes"] >= 1 for r in ends)
+    # by its rule, each may be what it truly is (a|b: any end state is a or b)
+    assert all(set(r["symbols_true"]) <= set(r["may_be"]) <= {"a", "b"} for r in ends)
     assert on["accuracy"] >= off["accuracy"]
     assert [{k: v for k, v in r.items() if k not in JUDGED} for r in metrics["true"]] == [
         {k: v for k, v in r.items() if k not in JUDGED} for r in metrics["false"]

@@ -179,15 +179,8 @@ class Session:
 
     def _proven_symbols(self, ends: Sequence[Any]) -> dict[int, frozenset[str]]:
         """Important-state index of each proven state -> the symbols it may be."""
-        from gstlo_cli.ground.matching import last_symbols, necessary_symbols
-
-        fsms = self.grounder.task_fsms
-        rule = {"end": last_symbols, "necessary": necessary_symbols}
         n = len(self.grounder.S_I)
-        return {
-            n + j: frozenset.intersection(*(rule[e.kind](fsms[k]) for k in e.tasks))
-            for j, e in enumerate(ends)
-        }
+        return {n + j: frozenset(e.may_be) for j, e in enumerate(ends)}
 
     def _where(self, index: int, ends: Sequence[Any]) -> tuple[int, int] | None:
         """The evaluator's position of important state ``index`` (proven states after ``S_I``)."""
@@ -316,7 +309,11 @@ class Session:
                 "where": self._describe(self._where(i, ends)),
                 "named_as": (best or {}).get(i),
             }
-            | ({"successes": ends[i - n].successes} if i >= n else {})
+            | (
+                {"successes": ends[i - n].successes, "may_be": sorted(ends[i - n].may_be)}
+                if i >= n
+                else {}
+            )
             for i in range(n + len(ends))
         ]
         result["matching"] = {

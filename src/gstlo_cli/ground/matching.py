@@ -702,14 +702,24 @@ def last_symbols(formula_fsm: nx.DiGraph) -> frozenset[str]:
     return frozenset(formula_fsm.nodes[u]["symbol"] for u in formula_fsm.predecessors(end))
 
 
-def necessary_symbols(formula_fsm: nx.DiGraph) -> frozenset[str]:
-    """The symbols on every path v0 -> vT: every word of the task holds them."""
+def necessary_symbols(formula_fsm: nx.DiGraph, ending: str | None = None) -> frozenset[str]:
+    """The symbols every word of the task holds; with ``ending``, every word that ends in it
+    (``ending`` included; empty when no word ends in it)."""
     start, end = initial_node(formula_fsm), accepting_node(formula_fsm)
-    out = set()
-    for symbol in symbols_of(formula_fsm):
-        keep = [n for n, d in formula_fsm.nodes(data=True) if d.get("symbol") != symbol]
-        if not nx.has_path(formula_fsm.subgraph(keep), start, end):
-            out.add(symbol)
+    nodes = formula_fsm.nodes
+    targets = [end] if ending is None else []
+    if ending is not None:
+        targets = [u for u in formula_fsm.predecessors(end) if nodes[u].get("symbol") == ending]
+        if not targets:
+            return frozenset()
+    out = set(symbols_of(formula_fsm))
+    for target in targets:
+        here = set()
+        for symbol in out:
+            keep = [n for n, d in nodes(data=True) if n == target or d.get("symbol") != symbol]
+            if not nx.has_path(formula_fsm.subgraph(keep), start, target):
+                here.add(symbol)
+        out = here | ({ending} if ending is not None else set())
     return frozenset(out)
 
 

@@ -353,21 +353,61 @@ class Grounder:
         return dict(self._losses)
 
     def proven_states(self) -> list[Any]:
-        """``learn.proven``: the end states (``config.end_states``) and then the necessary
-        states (``config.necessary_states``) of the successes stored now, less those already
-        in ``S_I``. They change nothing the learner does."""
-        from gstlo_cli.ground.matching import necessary_symbols
-        from gstlo_cli.learn.proven import end_states, necessary_states
+        """``learn.proven``: the end states (``config.end_states``), then the necessary and
+        before-end states (``config.necessary_states``) of the successes stored now, less
+        those already in ``S_I``, each with the symbols it may be (``may_be``, from the task
+        FSMs). They change nothing the learner does."""
+        from gstlo_cli.ground.matching import last_symbols, necessary_symbols
+        from gstlo_cli.learn.proven import (
+            before_end_states,
+            end_states,
+            successes_of,
+            visited_by_all,
+        )
 
         cfg = self.config
-        wins = list(self.positive)
+        sim = cfg.similarity
+        stored = list(self.positive)
         embed = self.representation.embed
-        out = end_states(wins, embed, cfg.similarity, self._si_emb) if cfg.end_states else []
-        if cfg.necessary_states:
-            for k, fsm in enumerate(self.task_fsms):
-                known = np.concatenate([self._si_emb, *(p.embedding[None] for p in out)])
-                n = len(necessary_symbols(fsm))
-                out += necessary_states(wins, k, n, embed, cfg.similarity, known)
+        ends = end_states(stored, embed, sim, self._si_emb) if cfg.end_states else []
+        lasts = [last_symbols(f) for f in self.task_fsms]
+        necessary = [necessary_symbols(f) for f in self.task_fsms]
+        commons = [
+            visited_by_all(successes_of(stored, k), embed, sim) if cfg.necessary_states else None
+            for k in range(len(self.task_fsms))
+        ]
+
+        def possible_ends(end: Any, k: int) -> frozenset[str]:
+            # not visited by every success: not a symbol that every word holds
+            c = commons[k]
+            inside = c is not None and c.holds(end.embedding, sim)
+            return lasts[k] if inside else lasts[k] - necessary[k]
+
+        for e in ends:
+            e.may_be = frozenset.intersection(*(possible_ends(e, k) for k in e.tasks))
+        out = list(ends)
+        if not cfg.necessary_states:
+            return out
+
+        def known() -> np.ndarray:
+            return np.concatenate([self._si_emb, *(p.embedding[None] for p in out)])
+
+        for k, fsm in enumerate(self.task_fsms):
+            c = commons[k]
+            if c is not None and necessary[k] and c.groups() <= len(necessary[k]):
+                for p in c.states("necessary", k, known(), sim):
+                    p.may_be = necessary[k]
+                    out.append(p)
+            for e in ends:
+                if k not in e.tasks:
+                    continue
+                words = {x: necessary_symbols(fsm, ending=x) for x in possible_ends(e, k)}
+                if not words:
+                    continue
+                bound = min(len(w) for w in words.values())
+                for p in before_end_states(stored, k, e, bound, embed, sim, known()):
+                    p.may_be = frozenset().union(*words.values())
+                    out.append(p)
         return out
 
     def embed(self, obs: np.ndarray) -> np.ndarray:

@@ -16,6 +16,15 @@ observation:
   by chance when the successes are few), so the rule takes them only when there are no more of
   them than the task has necessary symbols: then, if each such symbol holds at one observation,
   they are exactly those symbols' states.
+- **Before-end states** (``before_end_states``). The same for the successes that end at one end
+  state: they all followed words that end in its symbol ``x``, so they all visit the symbols
+  that every word ending in ``x`` holds (``necessary_symbols(fsm, ending=x)``, ``x``
+  included: ``c``, ``e``, ``d``, ``b`` and ``f`` for ``x = d`` in ``c&((e;d)|(a;g))&(b;f)``).
+  ``x`` is not known, but it is one of the task's last symbols, and not a necessary symbol when
+  the end state is not among the observations every success visits (every success visits a
+  necessary symbol's state). The rule takes the observations those successes all visit when
+  there are no more of them than the fewest such symbols any possible ``x`` has (the grounder
+  works this bound out from the task FSM): then they are exactly the states of ``x``'s.
 
 Which symbol each proven state is, the matching decides (``ground.matching.extend``, by agreement
 with the stored trajectories). Measured on the 30 final checkpoints of the 9 x 9 / 7-letter
@@ -58,7 +67,7 @@ class ProvenState:
     """A group of observations that the stored successes show to be a subgoal state."""
 
     kind: str
-    """``"end"`` or ``"necessary"`` (module docstring)."""
+    """``"end"``, ``"necessary"`` or ``"before_end"`` (module docstring)."""
     obs: np.ndarray
     """uint8 [H, W, C]: the group's representative."""
     embedding: np.ndarray
@@ -70,7 +79,9 @@ class ProvenState:
     tasks: tuple[int, ...]
     """Tasks (indices in the grounder's list) whose stored successes show it."""
     successes: int
-    """Stored successes that show it (end there; for a necessary state, all those read)."""
+    """Stored successes that show it (end there; for the other kinds, all those read)."""
+    may_be: frozenset[str] = frozenset()
+    """The symbols it may be, by its rule (set by the grounder from the task FSMs)."""
 
 
 def _group(z: np.ndarray, similarity: float) -> tuple[np.ndarray, list[int]]:
@@ -137,6 +148,93 @@ def end_states(
     return out
 
 
+@dataclass
+class Common:
+    """What every one of some successes visits: distinct images, grouped."""
+
+    obs: np.ndarray
+    """uint8 [M, H, W, C]: the images every one of them visits (exact duplicates once)."""
+    embedding: np.ndarray
+    """float32 [M, d]."""
+    group_of: np.ndarray
+    """int [M]: the group of each image (``_group``)."""
+    heads: list[int]
+    """The image that represents each group."""
+    t: np.ndarray
+    """int [M]: where each image is in the latest of those successes."""
+    latest: Trajectory
+    successes: int
+
+    def groups(self) -> int:
+        return len(self.heads)
+
+    def holds(self, z: np.ndarray, similarity: float) -> bool:
+        """Some image here is at ``similarity`` of the unit row ``z``."""
+        return bool(len(self.embedding)) and float(np.max(self.embedding @ z)) >= similarity
+
+    def states(
+        self, kind: str, task: int, known: np.ndarray | None, similarity: float
+    ) -> list[ProvenState]:
+        """One proven state per group, less the groups similar to ``known``."""
+        out = []
+        for h in self.heads:
+            if _is_known(self.embedding[h], known, similarity):
+                continue
+            out.append(
+                ProvenState(
+                    kind=kind,
+                    obs=self.obs[h].copy(),
+                    embedding=self.embedding[h].copy(),
+                    episode_id=int(self.latest.episode_id),
+                    t=int(self.t[h]),
+                    tasks=(int(task),),
+                    successes=self.successes,
+                )
+            )
+        return out
+
+
+def visited_by_all(
+    wins: Sequence[Trajectory],
+    embed: Callable[[np.ndarray], np.ndarray],
+    similarity: float,
+    limit: int = NECESSARY_LIMIT,
+) -> Common | None:
+    """The images that each of the latest ``limit`` of ``wins`` visits (by episode id), grouped;
+    None when there are no trajectories or no such image."""
+    wins = sorted((tr for tr in wins if len(tr.obs)), key=lambda tr: tr.episode_id)[
+        -max(1, int(limit)) :
+    ]
+    if not wins:
+        return None
+    allobs = np.concatenate([tr.obs for tr in wins])
+    first, inverse = unique_rows(allobs)
+    offsets = np.concatenate([[0], np.cumsum([len(tr.obs) for tr in wins])])
+    common: set[int] | None = None
+    for j in range(len(wins)):
+        seen = set(inverse[offsets[j] : offsets[j + 1]].tolist())
+        common = seen if common is None else common & seen
+        if not common:
+            return None
+    ids = np.array(sorted(common), dtype=np.int64)
+    z = np.asarray(embed(allobs[first[ids]]), dtype=np.float32)
+    group_of, heads = _group(z, similarity)
+    at = inverse[offsets[-2] : offsets[-1]]
+    return Common(
+        obs=allobs[first[ids]],
+        embedding=z,
+        group_of=group_of,
+        heads=heads,
+        t=np.array([int(np.flatnonzero(at == i)[0]) for i in ids], dtype=np.int64),
+        latest=wins[-1],
+        successes=len(wins),
+    )
+
+
+def successes_of(trajectories: Sequence[Trajectory], task: int) -> list[Trajectory]:
+    return [tr for tr in trajectories if tr.success and tr.task == task and len(tr.obs)]
+
+
 def necessary_states(
     trajectories: Sequence[Trajectory],
     task: int,
@@ -152,41 +250,37 @@ def necessary_states(
     left out after the count."""
     if necessary < 1:
         return []
-    wins = sorted(
-        (tr for tr in trajectories if tr.success and tr.task == task and len(tr.obs)),
-        key=lambda tr: tr.episode_id,
-    )[-max(1, int(limit)) :]
+    common = visited_by_all(successes_of(trajectories, task), embed, similarity, limit)
+    if common is None or common.groups() > necessary:
+        return []
+    return common.states("necessary", task, known, similarity)
+
+
+def before_end_states(
+    trajectories: Sequence[Trajectory],
+    task: int,
+    end: ProvenState,
+    bound: int,
+    embed: Callable[[np.ndarray], np.ndarray],
+    similarity: float,
+    known: np.ndarray | None = None,
+    limit: int = NECESSARY_LIMIT,
+) -> list[ProvenState]:
+    """The observations every stored success of ``task`` that ends at the end state ``end``
+    visits, grouped; none when there are more groups than ``bound`` (module docstring: the
+    fewest symbols that every word ending in a symbol ``end`` may be holds, that symbol
+    included). Groups similar to ``known`` (``end`` itself among them) are left out after the
+    count."""
+    if bound < 1:
+        return []
+    wins = successes_of(trajectories, task)
     if not wins:
         return []
-    allobs = np.concatenate([tr.obs for tr in wins])
-    first, inverse = unique_rows(allobs)
-    offsets = np.concatenate([[0], np.cumsum([len(tr.obs) for tr in wins])])
-    common: set[int] | None = None
-    for j in range(len(wins)):
-        seen = set(inverse[offsets[j] : offsets[j + 1]].tolist())
-        common = seen if common is None else common & seen
-        if not common:
-            return []
-    ids = np.array(sorted(common), dtype=np.int64)
-    z = np.asarray(embed(allobs[first[ids]]), dtype=np.float32)
-    group_of, heads = _group(z, similarity)
-    if len(heads) > necessary:
+    last = np.stack([tr.obs[-1] for tr in wins])
+    first, inverse = unique_rows(last)
+    near = np.asarray(embed(last[first]), dtype=np.float32) @ end.embedding >= similarity
+    mine = [tr for tr, i in zip(wins, inverse, strict=True) if near[i]]
+    common = visited_by_all(mine, embed, similarity, limit)
+    if common is None or common.groups() > bound:
         return []
-    latest = wins[-1]
-    at = inverse[offsets[-2] : offsets[-1]]
-    out = []
-    for h in heads:
-        if _is_known(z[h], known, similarity):
-            continue
-        out.append(
-            ProvenState(
-                kind="necessary",
-                obs=allobs[first[ids[h]]].copy(),
-                embedding=z[h].copy(),
-                episode_id=int(latest.episode_id),
-                t=int(np.flatnonzero(at == ids[h])[0]),
-                tasks=(int(task),),
-                successes=len(wins),
-            )
-        )
-    return out
+    return common.states("before_end", task, known, similarity)
