@@ -94,6 +94,8 @@ def test_a_config_file_reaches_every_gstlo_variant_over_its_own_defaults(tmp_pat
     gstlo, b1, naive = configs["gstlo"], configs["baseline1"], configs["naive-ppo"]
     assert gstlo.borrow_positives and gstlo.pre_fr
     assert b1.borrow_positives and not b1.pre_fr  # baseline1 stays eq. 5 without pre_FR
+    # ... and the paper's baseline: without proven states, which GSTLO has by default
+    assert not (b1.end_states or b1.necessary_states) and gstlo.end_states
     assert gstlo.importance.hidden_sizes == (32, 32)  # a list in TOML, a tuple in the config
     assert gstlo.representation.embed_dim == 32  # the experiment's own overrides are kept
     assert not hasattr(naive, "borrow_positives")

@@ -1,7 +1,8 @@
 """The methods of the paper's comparisons behind one name each (Section V-A, Appendix C).
 
 - ``gstlo``: the full method (``LearnerConfig()``);
-- ``baseline1``: eq. 5 without pre_FR (``LearnerConfig(pre_fr=False)``), Section V-A;
+- ``baseline1``: eq. 5 without pre_FR (``LearnerConfig(pre_fr=False)``), Section V-A, and
+  without the proven states of ``learn.proven`` (not in the paper);
 - ``gstlo-random-explore``: uniform random actions after the working node
   (``LearnerConfig(exploration="random")``), Fig. 12;
 - ``gstlo-options``: one option per learned subgoal instead of the FF (Fig. 11),
@@ -57,7 +58,8 @@ def default_config(method: str) -> Any:
     from gstlo_cli.learn.config import LearnerConfig
 
     if method == "baseline1":
-        return LearnerConfig(pre_fr=False)
+        # the paper's baseline: no proven states (learn.proven is this project's addition)
+        return LearnerConfig(pre_fr=False, end_states=False, necessary_states=False)
     if method == "gstlo-random-explore":
         return LearnerConfig(exploration="random")
     if method == "gstlo-options":

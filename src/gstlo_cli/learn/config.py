@@ -242,8 +242,9 @@ class LearnerConfig(ConfigFile):
     ``necessary_states`` false): only the rebuilt FSMs' important states, the paper's method."""
     necessary_states: bool = True
     """Count as important states too the observations that every stored success of a task
-    visits, when there are no more of them than the task has symbols that every word holds
-    (``learn.proven``; not in the paper); see ``end_states``."""
+    visits, when there are no more of them than the task has symbols that every word holds,
+    and the same for the successes that end at one end state (``learn.proven``: necessary and
+    before-end states; not in the paper); see ``end_states``."""
     reopen_incomplete: bool = True
     """Once every task's tree is closed, put back into the frontier (once) each node with fewer
     children than the task language's shape allows at its depth (``RebuiltFSM.incomplete_nodes``:
