@@ -378,13 +378,15 @@ class Grounder:
         ]
 
         def possible_ends(end: Any, k: int) -> frozenset[str]:
-            # not visited by every success: not a symbol that every word holds
+            # Not visited by every success: not a symbol that every word holds, where each
+            # symbol holds at one observation (the before-end rule's assumption; the end
+            # state's own may_be keeps every last symbol, which holds without it).
             c = commons[k]
             inside = c is not None and c.holds(end.embedding, sim)
             return lasts[k] if inside else lasts[k] - necessary[k]
 
         for e in ends:
-            e.may_be = frozenset.intersection(*(possible_ends(e, k) for k in e.tasks))
+            e.may_be = frozenset.intersection(*(lasts[k] for k in e.tasks))
         out = list(ends)
         if not cfg.necessary_states:
             return out
