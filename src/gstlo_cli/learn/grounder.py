@@ -369,7 +369,14 @@ class Grounder:
         sim = cfg.similarity
         stored = list(self.positive)
         embed = self.representation.embed
-        ends = end_states(stored, embed, sim, self._si_emb) if cfg.end_states else []
+        # Every end group, those that are states of S_I too: the before-end rule reads them all.
+        groups = end_states(stored, embed, sim) if cfg.end_states or cfg.necessary_states else []
+        si = self._si_emb
+        ends = (
+            [e for e in groups if not (len(si) and float(np.max(si @ e.embedding)) >= sim)]
+            if cfg.end_states
+            else []
+        )
         lasts = [last_symbols(f) for f in self.task_fsms]
         necessary = [necessary_symbols(f) for f in self.task_fsms]
         commons = [
@@ -400,7 +407,7 @@ class Grounder:
                 for p in c.states("necessary", k, known(), sim):
                     p.may_be = necessary[k]
                     out.append(p)
-            for e in ends:
+            for e in groups:
                 if k not in e.tasks:
                     continue
                 words = {x: necessary_symbols(fsm, ending=x) for x in possible_ends(e, k)}
