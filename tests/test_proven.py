@@ -113,7 +113,7 @@ def test_necessary_states_are_what_every_success_visits_when_few_enough():
     wins = [
         traj(b, True, 0, via=(0, 4)),
         traj(b, True, 1, via=(8, 4)),
-        traj(b, True, 2, via=(4, 1)),
+        traj(b, True, 2, via=(1, 4)),
         traj(a, False, 3, via=(5, 7)),  # a failure takes no part
         traj(b, True, 4, task=1, via=(3, 5)),  # nor does another task's success
     ]
@@ -131,7 +131,10 @@ def test_necessary_states_are_what_every_success_visits_when_few_enough():
     assert necessary_states(wins, 0, 0, REP.embed, 0.9) == []
     # a known state is left out after the count
     known = REP.embed(b[None])
-    assert [p.t for p in necessary_states(wins, 0, 2, REP.embed, 0.9, known)] == [0]
+    assert [p.t for p in necessary_states(wins, 0, 2, REP.embed, 0.9, known)] == [1]
+    # every success starting from one view visits it: then the rule proves nothing
+    fixed = [traj(b, True, j, via=(0, 4)) for j in range(3)]
+    assert necessary_states(fixed, 0, 3, REP.embed, 0.9) == []
 
 
 def test_an_end_state_is_named_by_agreement_with_the_runs():

@@ -361,6 +361,7 @@ class Grounder:
         from gstlo_cli.learn.proven import (
             before_end_states,
             end_states,
+            provable,
             successes_of,
             visited_by_all,
         )
@@ -403,7 +404,7 @@ class Grounder:
 
         for k, fsm in enumerate(self.task_fsms):
             c = commons[k]
-            if c is not None and necessary[k] and c.groups() <= len(necessary[k]):
+            if necessary[k] and provable(c, len(necessary[k])):
                 for p in c.states("necessary", k, known(), sim):
                     p.may_be = necessary[k]
                     out.append(p)

@@ -45,6 +45,11 @@ Decisions:
   states are read from the latest ``limit`` successes of each task, by exact images (an image
   that differs in one pixel is another observation, so noise makes the rule find nothing rather
   than something wrong).
+- Fixed starts: where every episode starts from one view (MiniHack), every success visits
+  it, so it is among the common images of any set of successes; a set whose common images
+  hold one that starts a success proves nothing (``provable``). Without this, the before-end
+  rule took 8 start views in the two MiniHack checkpoints measured, whose end states are many
+  images of one object, so that the few successes ending at one image shared little else.
 - A group similar to an important state already known (``S_I``, or an end state for the
   necessary ones) is that state, not a new one.
 - Cost: both rules over the 12,071 successes stored at the end of a 1 M-step 9 x 9 run took
@@ -167,6 +172,8 @@ class Common:
     """int [M]: where each image is in the latest of those successes."""
     latest: Trajectory
     successes: int
+    starts: bool = False
+    """Some of these images is the first observation of one of the successes."""
 
     def groups(self) -> int:
         return len(self.heads)
@@ -223,7 +230,9 @@ def visited_by_all(
     z = np.asarray(embed(allobs[first[ids]]), dtype=np.float32)
     group_of, heads = _group(z, similarity)
     at = inverse[offsets[-2] : offsets[-1]]
+    first_seen = {int(inverse[o]) for o in offsets[:-1]}
     return Common(
+        starts=bool(first_seen & common),
         obs=allobs[first[ids]],
         embedding=z,
         group_of=group_of,
@@ -249,14 +258,21 @@ def necessary_states(
 ) -> list[ProvenState]:
     """The observations every stored success of ``task`` visits (its latest ``limit``
     successes), grouped; none when there are more groups than ``necessary`` (the number of
-    symbols every word of the task holds) or no such symbol. Groups similar to ``known`` are
-    left out after the count."""
+    symbols every word of the task holds), no such symbol, or one of them starts a success
+    (``provable``). Groups similar to ``known`` are left out after the count."""
     if necessary < 1:
         return []
     common = visited_by_all(successes_of(trajectories, task), embed, similarity, limit)
-    if common is None or common.groups() > necessary:
+    if not provable(common, necessary):
         return []
     return common.states("necessary", task, known, similarity)
+
+
+def provable(common: Common | None, bound: int) -> bool:
+    """The rule may take these common images: some, no more groups than ``bound``, and none
+    that starts one of the successes (where every episode starts from one view, every success
+    visits it; then the symbols' states cannot all be among so few, and the rule is off)."""
+    return common is not None and not common.starts and 1 <= common.groups() <= bound
 
 
 def before_end_states(
@@ -269,21 +285,20 @@ def before_end_states(
     known: np.ndarray | None = None,
     limit: int = NECESSARY_LIMIT,
 ) -> list[ProvenState]:
-    """The observations every stored success of ``task`` that ends at the end state ``end``
+    """The observations every stored success of ``task`` that ends at the end state's image
     visits, grouped; none when there are more groups than ``bound`` (module docstring: the
     fewest symbols that every word ending in a symbol ``end`` may be holds, that symbol
-    included). Groups similar to ``known`` (``end`` itself among them) are left out after the
-    count."""
+    included) or one of them starts a success (``provable``). Groups similar to ``known``
+    (``end`` itself among them) are left out after the count."""
     if bound < 1:
         return []
     wins = successes_of(trajectories, task)
     if not wins:
         return []
-    last = np.stack([tr.obs[-1] for tr in wins])
-    first, inverse = unique_rows(last)
-    near = np.asarray(embed(last[first]), dtype=np.float32) @ end.embedding >= similarity
-    mine = [tr for tr, i in zip(wins, inverse, strict=True) if near[i]]
+    # The successes that end at exactly the end state's image (so it is among the images
+    # they all visit, and counts towards the bound).
+    mine = [tr for tr in wins if np.array_equal(tr.obs[-1], end.obs)]
     common = visited_by_all(mine, embed, similarity, limit)
-    if common is None or common.groups() > bound:
+    if not provable(common, bound):
         return []
     return common.states("before_end", task, known, similarity)
