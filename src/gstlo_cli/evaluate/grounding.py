@@ -223,7 +223,12 @@ class Session:
         return per_task
 
     def evaluate(self, full: bool = False) -> dict[str, Any]:
-        """Matching, labeling and the evaluator's scores now. ``full`` adds the tables."""
+        """Matching, labeling and the evaluator's scores now. ``full`` adds the tables.
+
+        Proven states (``learn.proven``) count in ``accuracy`` at every call; only ``full``
+        names them (``matching.extend``, seconds on a large grid), so the naming accuracy of
+        the metrics lines is that of the rebuilt FSMs' matching, and the summary's includes
+        the proven states named by agreement."""
         from gstlo_cli.ground.matching import (
             extend,
             grounding_accuracy,

@@ -735,9 +735,10 @@ def extend(
     trajectories (DESIGN.md 6: "use it to rank candidates").
 
     An end state ended stored successes of some tasks, so its symbol can end a word of each of
-    them (``last_symbols``); a necessary state is one of its task's ``necessary_symbols``; the
-    caller says which. For every fitting labeling (the empty one when none fits), each proven
-    state gets one of its symbols that the labeling leaves unnamed, or none, one-to-one; every
+    them (``last_symbols``); a necessary or before-end state is one of the symbols its rule
+    names (``necessary_symbols``); the caller says which (``learn.proven.ProvenState.may_be``).
+    For every fitting labeling (the empty one when none fits), each proven state gets one of
+    its symbols that the labeling leaves unnamed, or none, one-to-one; every
     such extension is scored with ``rank``'s agreement, and the labeling is kept with each of
     its best-scoring extensions (ties kept: a state whose symbol the runs cannot tell stays a
     candidate of several symbols, or of none, and is not named). The agreement is that of the
