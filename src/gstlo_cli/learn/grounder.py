@@ -361,7 +361,7 @@ class Grounder:
         from gstlo_cli.learn.proven import (
             before_end_states,
             end_states,
-            provable,
+            necessary_states,
             successes_of,
             visited_by_all,
         )
@@ -403,11 +403,11 @@ class Grounder:
             return np.concatenate([self._si_emb, *(p.embedding[None] for p in out)])
 
         for k, fsm in enumerate(self.task_fsms):
-            c = commons[k]
-            if necessary[k] and provable(c, len(necessary[k])):
-                for p in c.states("necessary", k, known(), sim):
-                    p.may_be = necessary[k]
-                    out.append(p)
+            for p in necessary_states(
+                stored, k, len(necessary[k]), embed, sim, known(), common=commons[k]
+            ):
+                p.may_be = necessary[k]
+                out.append(p)
             for e in groups:
                 if k not in e.tasks:
                     continue

@@ -255,14 +255,17 @@ def necessary_states(
     similarity: float,
     known: np.ndarray | None = None,
     limit: int = NECESSARY_LIMIT,
+    common: Common | None = None,
 ) -> list[ProvenState]:
     """The observations every stored success of ``task`` visits (its latest ``limit``
     successes), grouped; none when there are more groups than ``necessary`` (the number of
     symbols every word of the task holds), no such symbol, or one of them starts a success
-    (``provable``). Groups similar to ``known`` are left out after the count."""
+    (``provable``). Groups similar to ``known`` are left out after the count. ``common``:
+    ``visited_by_all`` of those successes when the caller has it already."""
     if necessary < 1:
         return []
-    common = visited_by_all(successes_of(trajectories, task), embed, similarity, limit)
+    if common is None:
+        common = visited_by_all(successes_of(trajectories, task), embed, similarity, limit)
     if not provable(common, necessary):
         return []
     return common.states("necessary", task, known, similarity)
