@@ -260,11 +260,41 @@ def resumed_equals_uninterrupted(path, at: int, until: int, **kw) -> Grounder:
     assert h.log == g.log
     assert h.losses == g.losses
     assert [s.obs.tobytes() for s in h.S_I] == [s.obs.tobytes() for s in g.S_I]
+    assert [(p.obs.tobytes(), p.episode_id, p.may_be) for p in h.kept] == [
+        (p.obs.tobytes(), p.episode_id, p.may_be) for p in g.kept
+    ]
     return g
 
 
 def test_checkpoint_round_trip_weights_only(tmp_path):
     resumed_equals_uninterrupted(tmp_path / "ck.pt", 3000, 5000)
+
+
+def test_kept_proven_states_outlive_their_successes_and_resume_as_the_run_goes(tmp_path):
+    """``keep_proven_every``: proven states are kept on the learner's own cadence, saved in
+    checkpoints, and still there when every success that showed them has left ``B_P``."""
+    from gstlo_cli.learn.buffers import TrajectoryBuffer
+
+    g = resumed_equals_uninterrupted(tmp_path / "ck.pt", 1500, 3000, keep_proven_every=500)
+    assert g.kept and {p.kind for p in g.kept} <= {"end", "necessary", "before_end"}
+    assert all(p.may_be for p in g.kept)
+    kept_events = [e for e in g.log if e["event"] == "kept_proven"]
+    assert len(kept_events) == len(g.kept)
+    assert make_grounder().kept == [] and make_grounder().config.keep_proven_every == 20_000
+    g.positive = TrajectoryBuffer(1)  # every stored success gone
+    assert g._proven_now() == []
+    sim = g.config.similarity
+    z = g.representation.embed(np.stack([p.obs for p in g.kept]))
+    outside = {
+        p.obs.tobytes()
+        for p, e in zip(g.kept, z, strict=True)
+        if not (len(g._si_emb) and float(np.max(g._si_emb @ e)) >= sim)
+    }
+    left = {p.obs.tobytes() for p in g.proven_states()}
+    assert left and left <= outside  # what S_I does not hold yet is still there
+    off = make_grounder(keep_proven_every=0)
+    off.run(1500)
+    assert off.kept == [] and not [e for e in off.log if e["event"] == "kept_proven"]
 
 
 def test_bad_input_messages():

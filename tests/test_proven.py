@@ -211,3 +211,55 @@ def test_a_real_run_s_proven_states_are_letters_and_change_no_learning(tmp_path,
         {k: v for k, v in r.items() if k not in JUDGED} for r in metrics["false"]
     ]
     assert on["important_states"] == off["important_states"]
+
+
+def test_kept_proven_states_keep_their_truth_across_a_resume(tmp_path, monkeypatch):
+    """The evaluator holds the episodes of kept proven states through checkpoints, so a
+    resumed run reports what the uninterrupted one reports."""
+    monkeypatch.chdir(tmp_path)
+    config = tmp_path / "keep.toml"
+    # a small B_P, so that successes that showed a kept state leave it before the end
+    config.write_text("keep_proven_every = 400\nbuffer_capacity_states = 600\n" + FAST)
+    common = ["--task", "a|b", *TINY, "--config", str(config), "--checkpoint-every", "800",
+              "--seed", "3", "--json"]  # fmt: skip
+    whole = runner.invoke(app, ["ground", *common, "--steps", "2400", "--out", "whole"])
+    part = runner.invoke(app, ["ground", *common, "--steps", "1600", "--out", "part"])
+    assert whole.exit_code in (0, 1) and part.exit_code in (0, 1), whole.output + part.output
+    resumed = runner.invoke(app, ["ground", "--resume", "part", "--steps", "2400", "--json"])
+    assert resumed.exit_code == whole.exit_code, resumed.output
+    a, b = json.loads(whole.stdout), json.loads(resumed.stdout)
+    for key in ("accuracy", "accuracy_rebuilt", "proven_states", "naming_accuracy"):
+        assert a[key] == b[key], key
+    assert a["important_state_table"] == b["important_state_table"]
+    assert a["proven_states"] and all(
+        r["symbols_true"] for r in a["important_state_table"] if r["kind"] != "S_I"
+    )
+
+
+def test_the_evaluator_keeps_the_truth_of_kept_states_whose_successes_are_gone(tmp_path):
+    from gstlo_cli.evaluate.grounding import GroundJob, _make_session, run_session, start_run
+    from gstlo_cli.learn.buffers import TrajectoryBuffer
+    from gstlo_cli.learn.config import LearnerConfig
+
+    config = LearnerConfig.from_toml("keep_proven_every = 400\n" + FAST)
+    job = GroundJob(
+        env="letter",
+        env_options={"size": 5, "letters": 2, "max_steps": 30},
+        tasks=["a|b"],
+        seed=3,
+        steps=1600,
+        num_envs=4,
+        checkpoint_every=800,
+    )
+    session = start_run(job, config, tmp_path / "run")
+    run_session(session)
+    g = session.grounder
+    assert g.kept
+    g.positive = TrajectoryBuffer(1)  # every success that showed them gone from B_P
+    session.save_checkpoint()  # the evaluator forgets those episodes, but not the kept states'
+    again = _make_session(job, config, tmp_path / "run")
+    again.load_checkpoint()
+    rows = [r for r in again.evaluate(full=True)["important_state_table"] if r["kind"] != "S_I"]
+    assert rows and all(r["symbols_true"] for r in rows)
+    session.close()
+    again.close()

@@ -119,6 +119,7 @@ class Session:
         # Episodes the learner may still turn into important states: its buffers and the
         # candidates it holds pending (their provenance must stay judgeable after a resume).
         pending = [s.episode_id for task in getattr(g, "_pending", []) for s in task]
+        pending += [p.episode_id for p in getattr(g, "kept", [])]  # kept proven states
         self.recorder.keep_only([*(tr.episode_id for tr in (*g.positive, *g.negative)), *pending])
         state = {
             "format": RUN_FORMAT,

@@ -245,6 +245,13 @@ class LearnerConfig(ConfigFile):
     visits, when there are no more of them than the task has symbols that every word holds,
     and the same for the successes that end at one end state (``learn.proven``: necessary and
     before-end states; not in the paper); see ``end_states``."""
+    keep_proven_every: int = 20_000
+    """Every this many environment steps the grounder keeps the proven states of the moment
+    (``Grounder.kept``, saved in checkpoints): a state proven once stays a subgoal state after
+    the successes that showed it leave ``B_P``. 0: only the proven states of the successes
+    stored at each evaluation. A cadence of the learner's own (not the metrics'), so that a
+    run's result does not depend on how often it is evaluated, and a resumed run keeps what
+    the uninterrupted one keeps."""
     reopen_incomplete: bool = True
     """Once every task's tree is closed, put back into the frontier (once) each node with fewer
     children than the task language's shape allows at its depth (``RebuiltFSM.incomplete_nodes``:
@@ -303,6 +310,8 @@ class LearnerConfig(ConfigFile):
         _positive(self, "", ["buffer_capacity_states", "max_episode_steps", "metrics_every"])
         if self.buffer_capacity_mib is not None and not self.buffer_capacity_mib > 0:
             raise ConfigError("buffer_capacity_mib", "must be > 0 or none")
+        if self.keep_proven_every < 0:
+            raise ConfigError("keep_proven_every", "must be >= 0 (0 turns it off)")
         if self.node_turn_steps < 0:
             raise ConfigError("node_turn_steps", "must be >= 0 (0 turns it off)")
         if self.restart_unmatched < 0:

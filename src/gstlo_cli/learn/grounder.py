@@ -295,6 +295,9 @@ class Grounder:
         self._next_episode_id = 0
         self._since_round = 0
         self._since_metrics = 0
+        self.kept: list[Any] = []
+        """Proven states kept as the run goes (``config.keep_proven_every``)."""
+        self._next_keep = int(cfg.keep_proven_every)
         self._recent = [deque(maxlen=100) for _ in tasks]
         self._node_stats = [{"arrivals": 0, "leaf_hits": 0, "positives": 0} for _ in tasks]
         # node -> its _node_stats, for frontier nodes put back unclosed (node_turn_steps)
@@ -353,10 +356,44 @@ class Grounder:
         return dict(self._losses)
 
     def proven_states(self) -> list[Any]:
-        """``learn.proven``: the end states (``config.end_states``), then the necessary and
-        before-end states (``config.necessary_states``) of the successes stored now, less
-        those already in ``S_I``, each with the symbols it may be (``may_be``, from the task
-        FSMs). They change nothing the learner does."""
+        """``learn.proven``: the proven states of the successes stored now (``_proven_now``),
+        then those kept from earlier (``config.keep_proven_every``) that are none of them nor
+        in ``S_I``, with their embeddings of now. They change nothing the learner does."""
+        out = self._proven_now()
+        if not self.kept:
+            return out
+        sim = self.config.similarity
+        z = self.representation.embed(np.stack([p.obs for p in self.kept]))
+        for p, e in zip(self.kept, z, strict=True):
+            known = np.concatenate([self._si_emb, *(q.embedding[None] for q in out)])
+            if len(known) and float(np.max(known @ e)) >= sim:
+                continue
+            out.append(dataclasses.replace(p, embedding=e))
+        return out
+
+    def _keep_proven(self) -> None:
+        """Keep the proven states of now that are none of those kept (``keep_proven_every``):
+        a state proven once stays a subgoal state, though its successes leave ``B_P``."""
+        sim = self.config.similarity
+        now = self._proven_now()
+        if not now:
+            return
+        kept = (
+            self.representation.embed(np.stack([p.obs for p in self.kept]))
+            if self.kept
+            else np.zeros((0, self.representation.dim), dtype=np.float32)
+        )
+        for p in now:
+            if len(kept) and float(np.max(kept @ p.embedding)) >= sim:
+                continue
+            self.kept.append(dataclasses.replace(p, obs=p.obs.copy()))
+            kept = np.concatenate([kept, p.embedding[None]])
+            self._event(p.tasks[0], "kept_proven", rule=p.kind, kept=len(self.kept))
+
+    def _proven_now(self) -> list[Any]:
+        """The end states (``config.end_states``), then the necessary and before-end states
+        (``config.necessary_states``) of the successes stored now, less those already in
+        ``S_I``, each with the symbols it may be (``may_be``, from the task FSMs)."""
         from gstlo_cli.ground.matching import last_symbols, necessary_symbols
         from gstlo_cli.learn.proven import (
             before_end_states,
@@ -466,6 +503,10 @@ class Grounder:
                 if self._since_round >= self._period:
                     self._since_round = 0
                     self._train_round()
+                if self.config.keep_proven_every and self.env_steps >= self._next_keep:
+                    every = self.config.keep_proven_every
+                    self._next_keep = (self.env_steps // every + 1) * every
+                    self._keep_proven()
                 if on_metrics is not None and self._since_metrics >= self.config.metrics_every:
                     self._since_metrics = 0
                     self._wall += time.perf_counter() - start
@@ -1170,6 +1211,18 @@ class Grounder:
             ],
             "rng": self.rng.bit_generator.state,
             "ff_finished": self._ff_finished,
+            "kept_proven": [
+                {
+                    "kind": p.kind,
+                    "episode_id": p.episode_id,
+                    "t": p.t,
+                    "tasks": list(p.tasks),
+                    "successes": p.successes,
+                    "may_be": sorted(p.may_be),
+                }
+                for p in self.kept
+            ],
+            "next_keep": self._next_keep,
             "restarts": self.restarts,
             "wall_seconds": self._wall,
             "log": list(self.log),
@@ -1178,6 +1231,9 @@ class Grounder:
             "meta": meta,
             "si_obs": torch.from_numpy(np.stack([s.obs for s in self.S_I]))
             if self.S_I
+            else torch.zeros((0, *self.obs_shape), dtype=torch.uint8),
+            "kept_obs": torch.from_numpy(np.stack([p.obs for p in self.kept]))
+            if self.kept
             else torch.zeros((0, *self.obs_shape), dtype=torch.uint8),
             "pending_obs": [
                 torch.from_numpy(np.stack([c.obs for c in p]))
@@ -1237,6 +1293,27 @@ class Grounder:
         ]
         self.rng.bit_generator.state = meta["rng"]
         self._ff_finished = bool(meta.get("ff_finished", False))
+        # checkpoints written before 2026-12-18 keep no proven states
+        from gstlo_cli.learn.proven import ProvenState
+
+        kept_obs = state["kept_obs"].numpy() if "kept_obs" in state else None
+        self.kept = [
+            ProvenState(
+                kind=d["kind"],
+                obs=kept_obs[i].copy(),
+                embedding=np.zeros(self.representation.dim, dtype=np.float32),
+                episode_id=int(d["episode_id"]),
+                t=int(d["t"]),
+                tasks=tuple(d["tasks"]),
+                successes=int(d["successes"]),
+                may_be=frozenset(d["may_be"]),
+            )
+            for i, d in enumerate(meta.get("kept_proven", []))
+        ]
+        every = self.config.keep_proven_every
+        self._next_keep = int(
+            meta.get("next_keep", (self.env_steps // every + 1) * every if every else 0)
+        )
         self.restarts = int(meta.get("restarts", 0))
         self._wall = float(meta["wall_seconds"])
         self.log = list(meta["log"])
