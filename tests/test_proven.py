@@ -211,6 +211,15 @@ def test_a_real_run_s_proven_states_are_letters_and_change_no_learning(tmp_path,
         {k: v for k, v in r.items() if k not in JUDGED} for r in metrics["false"]
     ]
     assert on["important_states"] == off["important_states"]
+    # the printed result marks proven states with their rule and says how many there are
+    printed = runner.invoke(
+        app,
+        ["ground", "--task", "a|b", *TINY, "--steps", "1500", "--config",
+         str(tmp_path / "true.toml"), "--out", str(tmp_path / "printed"), "--seed", "3"],
+    )  # fmt: skip
+    assert printed.exit_code in (0, 1), printed.output
+    assert f"with {on['proven_states']} proven states" in printed.stdout
+    assert f"{ends[0]['index']} ({ends[0]['kind']})" in printed.stdout
 
 
 def test_kept_proven_states_keep_their_truth_across_a_resume(tmp_path, monkeypatch):

@@ -329,13 +329,19 @@ def _print_result(session, summary: dict[str, Any]) -> None:
     labels = Table(title="labeling", show_lines=False)
     for col in ("symbol", "important state", "where (evaluator)", "candidates", "correct"):
         labels.add_column(col)
+    # proven states (learn.proven) are marked with their rule: "3 (end)"
+    kinds = {r["index"]: r.get("kind", "S_I") for r in summary.get("important_state_table", [])}
+
+    def state(i: int) -> str:
+        return str(i) if kinds.get(i, "S_I") == "S_I" else f"{i} ({kinds[i]})"
+
     for symbol, row in summary.get("labeling", {}).items():
         correct = row.get("correct")
         labels.add_row(
             symbol,
-            "-" if row.get("state") is None else str(row["state"]),
+            "-" if row.get("state") is None else state(row["state"]),
             row.get("where") or "-",
-            ", ".join(map(str, row.get("candidates", []))) or "none",
+            ", ".join(map(state, row.get("candidates", []))) or "none",
             "yes" if correct else ("no" if correct is False else "?"),
         )
     console.print(labels)
