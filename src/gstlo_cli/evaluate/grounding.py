@@ -194,7 +194,7 @@ class Session:
         except KeyError:
             return None
 
-    def _truth_of_end(self, e: Any) -> frozenset[str]:
+    def _truth_of_proven(self, e: Any) -> frozenset[str]:
         try:
             return self.recorder.labels_at(e.episode_id, e.t)
         except KeyError:  # an episode the evaluator no longer holds (an older checkpoint)
@@ -258,7 +258,7 @@ class Session:
         truth = {i: self.recorder.truth_of_important(i) for i in range(len(g.S_I))}
         ends = self.proven_states()
         n = len(g.S_I)
-        truth |= {n + j: self._truth_of_end(e) for j, e in enumerate(ends)}
+        truth |= {n + j: self._truth_of_proven(e) for j, e in enumerate(ends)}
         consistency = None
         if full and (matching.fits or ends):
             probe = self.labeling_function(

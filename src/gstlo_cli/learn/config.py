@@ -235,7 +235,8 @@ class LearnerConfig(ConfigFile):
     """Count the last observations of stored successes as important states too
     (``learn.proven``; not in the paper): a success ends where the task completed, and a task
     completes only at a state where some symbol holds. Like ``necessary_states``, they are read
-    from ``B_P`` when the run is evaluated and change nothing the learner does; they count in
+    from ``B_P`` when the run is evaluated (and kept, ``keep_proven_every``) and change nothing
+    the learner does; they count in
     the grounding accuracy (``accuracy_rebuilt`` leaves them out), get symbols by agreement
     with the stored trajectories (``ground.matching.extend``) and join the labeling function,
     but have no FF head (so ``gstlo solve`` cannot go to them). False (with

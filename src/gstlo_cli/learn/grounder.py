@@ -298,6 +298,7 @@ class Grounder:
         self.kept: list[Any] = []
         """Proven states kept as the run goes (``config.keep_proven_every``)."""
         self._next_keep = int(cfg.keep_proven_every)
+        self._rules: tuple[list[Any], list[Any], list[dict[str, Any]]] | None = None
         self._recent = [deque(maxlen=100) for _ in tasks]
         self._node_stats = [{"arrivals": 0, "leaf_hits": 0, "positives": 0} for _ in tasks]
         # node -> its _node_stats, for frontier nodes put back unclosed (node_turn_steps)
@@ -362,11 +363,12 @@ class Grounder:
         out = self._proven_now()
         if not self.kept:
             return out
+        from gstlo_cli.learn.proven import is_known
+
         sim = self.config.similarity
         z = self.representation.embed(np.stack([p.obs for p in self.kept]))
         for p, e in zip(self.kept, z, strict=True):
-            known = np.concatenate([self._si_emb, *(q.embedding[None] for q in out)])
-            if len(known) and float(np.max(known @ e)) >= sim:
+            if is_known(e, np.concatenate([self._si_emb, *(q.embedding[None] for q in out)]), sim):
                 continue
             out.append(dataclasses.replace(p, embedding=e))
         return out
@@ -374,6 +376,8 @@ class Grounder:
     def _keep_proven(self) -> None:
         """Keep the proven states of now that are none of those kept (``keep_proven_every``):
         a state proven once stays a subgoal state, though its successes leave ``B_P``."""
+        from gstlo_cli.learn.proven import is_known
+
         sim = self.config.similarity
         now = self._proven_now()
         if not now:
@@ -384,20 +388,38 @@ class Grounder:
             else np.zeros((0, self.representation.dim), dtype=np.float32)
         )
         for p in now:
-            if len(kept) and float(np.max(kept @ p.embedding)) >= sim:
+            if is_known(p.embedding, kept, sim):
                 continue
             self.kept.append(dataclasses.replace(p, obs=p.obs.copy()))
             kept = np.concatenate([kept, p.embedding[None]])
             self._event(p.tasks[0], "kept_proven", rule=p.kind, kept=len(self.kept))
 
+    def _symbol_rules(self) -> tuple[list[Any], list[Any], list[dict[str, Any]]]:
+        """Per task: its last symbols, its necessary symbols, and for each last symbol the
+        symbols every word ending in it holds (``ground.matching``; computed once, the task
+        FSMs do not change)."""
+        if self._rules is None:
+            from gstlo_cli.ground.matching import last_symbols, necessary_symbols
+
+            lasts = [last_symbols(f) for f in self.task_fsms]
+            self._rules = (
+                lasts,
+                [necessary_symbols(f) for f in self.task_fsms],
+                [
+                    {x: necessary_symbols(f, ending=x) for x in last}
+                    for f, last in zip(self.task_fsms, lasts, strict=True)
+                ],
+            )
+        return self._rules
+
     def _proven_now(self) -> list[Any]:
         """The end states (``config.end_states``), then the necessary and before-end states
         (``config.necessary_states``) of the successes stored now, less those already in
         ``S_I``, each with the symbols it may be (``may_be``, from the task FSMs)."""
-        from gstlo_cli.ground.matching import last_symbols, necessary_symbols
         from gstlo_cli.learn.proven import (
             before_end_states,
             end_states,
+            is_known,
             necessary_states,
             successes_of,
             visited_by_all,
@@ -410,13 +432,8 @@ class Grounder:
         # Every end group, those that are states of S_I too: the before-end rule reads them all.
         groups = end_states(stored, embed, sim) if cfg.end_states or cfg.necessary_states else []
         si = self._si_emb
-        ends = (
-            [e for e in groups if not (len(si) and float(np.max(si @ e.embedding)) >= sim)]
-            if cfg.end_states
-            else []
-        )
-        lasts = [last_symbols(f) for f in self.task_fsms]
-        necessary = [necessary_symbols(f) for f in self.task_fsms]
+        ends = [e for e in groups if not is_known(e.embedding, si, sim)] if cfg.end_states else []
+        lasts, necessary, ending_in = self._symbol_rules()
         commons = [
             visited_by_all(successes_of(stored, k), embed, sim) if cfg.necessary_states else None
             for k in range(len(self.task_fsms))
@@ -439,7 +456,7 @@ class Grounder:
         def known() -> np.ndarray:
             return np.concatenate([self._si_emb, *(p.embedding[None] for p in out)])
 
-        for k, fsm in enumerate(self.task_fsms):
+        for k in range(len(self.task_fsms)):
             for p in necessary_states(
                 stored, k, len(necessary[k]), embed, sim, known(), common=commons[k]
             ):
@@ -448,7 +465,7 @@ class Grounder:
             for e in groups:
                 if k not in e.tasks:
                     continue
-                words = {x: necessary_symbols(fsm, ending=x) for x in possible_ends(e, k)}
+                words = {x: ending_in[k][x] for x in possible_ends(e, k)}
                 if not words:
                     continue
                 bound = min(len(w) for w in words.values())

@@ -35,9 +35,10 @@ protocol and the 6 of Room (docs/benchmarks.md, "Proven states").
 
 Decisions:
 - Proven states are read from ``B_P`` when they are asked for (the evaluation at each metrics
-  step and at the end), not kept by the learner: they change nothing it learns (the
-  label-blindness and resume tests hold as they were), and a success dropped from ``B_P``
-  (oldest first) takes its evidence with it.
+  step and at the end), and the grounder keeps those of the moment on a cadence of its own
+  (``LearnerConfig.keep_proven_every``), since a success dropped from ``B_P`` (oldest first)
+  takes its evidence with it. Neither changes anything the learner does (the
+  label-blindness and resume tests hold as they were).
 - Grouping: exact duplicates first (``unique_rows``); then, most frequent first, an image joins
   the first group whose representative's ``f_theta`` is at least ``similarity`` to its own (the
   rule the labeling function uses), else it starts a group. End states group only the ``limit``
@@ -108,7 +109,9 @@ def _group(z: np.ndarray, similarity: float) -> tuple[np.ndarray, list[int]]:
     return group_of, heads
 
 
-def _is_known(z: np.ndarray, known: np.ndarray | None, similarity: float) -> bool:
+def is_known(z: np.ndarray, known: np.ndarray | None, similarity: float) -> bool:
+    """The unit row ``z`` is at ``similarity`` of some row of ``known`` (the rule that makes
+    two observations one state)."""
     return known is not None and len(known) > 0 and float(np.max(known @ z)) >= similarity
 
 
@@ -136,7 +139,7 @@ def end_states(
     group_of, heads = _group(z, similarity)
     out = []
     for g, h in enumerate(heads):
-        if _is_known(z[h], known, similarity):
+        if is_known(z[h], known, similarity):
             continue
         members = order[np.flatnonzero(group_of == g)]
         rows = np.flatnonzero(np.isin(inverse, members))
@@ -164,8 +167,6 @@ class Common:
     """uint8 [M, H, W, C]: the images every one of them visits (exact duplicates once)."""
     embedding: np.ndarray
     """float32 [M, d]."""
-    group_of: np.ndarray
-    """int [M]: the group of each image (``_group``)."""
     heads: list[int]
     """The image that represents each group."""
     t: np.ndarray
@@ -180,7 +181,7 @@ class Common:
 
     def holds(self, z: np.ndarray, similarity: float) -> bool:
         """Some image here is at ``similarity`` of the unit row ``z``."""
-        return bool(len(self.embedding)) and float(np.max(self.embedding @ z)) >= similarity
+        return is_known(z, self.embedding, similarity)
 
     def states(
         self, kind: str, task: int, known: np.ndarray | None, similarity: float
@@ -188,7 +189,7 @@ class Common:
         """One proven state per group, less the groups similar to ``known``."""
         out = []
         for h in self.heads:
-            if _is_known(self.embedding[h], known, similarity):
+            if is_known(self.embedding[h], known, similarity):
                 continue
             out.append(
                 ProvenState(
@@ -228,14 +229,13 @@ def visited_by_all(
             return None
     ids = np.array(sorted(common), dtype=np.int64)
     z = np.asarray(embed(allobs[first[ids]]), dtype=np.float32)
-    group_of, heads = _group(z, similarity)
+    _, heads = _group(z, similarity)
     at = inverse[offsets[-2] : offsets[-1]]
     first_seen = {int(inverse[o]) for o in offsets[:-1]}
     return Common(
         starts=bool(first_seen & common),
         obs=allobs[first[ids]],
         embedding=z,
-        group_of=group_of,
         heads=heads,
         t=np.array([int(np.flatnonzero(at == i)[0]) for i in ids], dtype=np.int64),
         latest=wins[-1],
