@@ -159,6 +159,8 @@ def panels_at_budget(out: Path) -> dict:
             .get(last, {})
             .get("mean"),
             "naming_accuracy_mean_at_budget": stats["naming_accuracy"][last]["mean"],
+            # the naming accuracy perfect runs of these tasks would score (matching.naming_ceiling)
+            "naming_ceiling_mean": stats.get("naming_ceiling"),
             "success_rate_mean_at_budget": stats["success_rate"][last]["mean"],
             "budget": int(last),
         }

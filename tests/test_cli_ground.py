@@ -92,6 +92,7 @@ def test_tiny_run_writes_its_run_directory(tmp_path, fast_config, monkeypatch):
     for key in ("accuracy", "naming_accuracy", "env_steps", "wall_seconds", "labeling", "run_dir"):
         assert key in summary
     assert summary["env_steps"] >= 2000 or summary["unambiguous"]
+    assert summary["naming_ceiling"] == 1.0  # a;b: nothing to confuse (matching.naming_ceiling)
     # important states read as no symbol by the matching (0 when a one-to-one map fits)
     assert isinstance(summary["matching_erased"], int) and summary["matching_erased"] >= 0
     assert (result.exit_code == 0) == bool(summary["unambiguous"])

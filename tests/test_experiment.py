@@ -81,6 +81,13 @@ def test_aggregation_of_hand_made_metric_files(tmp_path):
     assert "accuracy_rebuilt" in ex.METRICS and not (tmp_path / "accuracy_rebuilt.png").exists()
     summary = json.loads((tmp_path / "results.json").read_text())
     assert summary["table"]["tiny"]["gstlo"]["accuracy"]["100"]["mean"] == pytest.approx(0.75)
+    # no run.json here: no naming ceiling; with the runs' tasks, the mean of theirs
+    assert summary["table"]["tiny"]["gstlo"]["naming_ceiling"] is None
+    for run, task in (("task0-seed0", "l;(w|g)"), ("task0-seed1", "a;b")):
+        (g / run / "run.json").write_text(json.dumps({"tasks": [task]}))
+    summary = ex.write_report(exp, tmp_path)["summary"]
+    assert summary["table"]["tiny"]["gstlo"]["naming_ceiling"] == pytest.approx((2 / 3 + 1) / 2)
+    assert summary["table"]["tiny"]["naive-ppo"]["naming_ceiling"] is None
 
 
 def test_a_config_file_reaches_every_gstlo_variant_over_its_own_defaults(tmp_path):

@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import networkx as nx
+import pytest
 
 from gstlo_cli.ground.matching import (
     erase_states,
     grounding_accuracy,
     match,
     naming_accuracy,
+    naming_ceiling,
     rank,
+    symbol_orbits,
     trajectory_agreement,
 )
 from gstlo_cli.tl import compile_fsm
@@ -359,3 +362,49 @@ def test_the_search_finds_exactly_the_labelings_the_definition_fits():
                 assert got.labelings == want, (formula, sorted(g.edges), frontier, exact)
                 fitting_seen += bool(want)
     assert fitting_seen > 50  # the random trees do fit, often enough to test the search
+
+
+def test_naming_ceiling_of_hand_picked_tasks():
+    def ceiling(*tasks):
+        return naming_ceiling([compile_fsm(t) for t in tasks])
+
+    assert ceiling("a;b") == 1.0
+    assert ceiling("l;(w|g)") == pytest.approx(2 / 3)
+    assert ceiling("a&b&c") == pytest.approx(1 / 3)
+    # a renaming that moves two symbols at once: no single swap keeps the language
+    orbits = symbol_orbits([compile_fsm("(a;b)|(c;d)")])
+    assert orbits["a"] == {"a", "c"} and orbits["b"] == {"b", "d"}
+    assert ceiling("(a;b)|(c;d)") == 0.5
+    # several tasks: one renaming must keep them all (DESIGN.md 6: ambiguity goes away)
+    assert ceiling("l;(w|g)", "w;l") == 1.0
+    assert ceiling("(f|a|d)&((b|g|c);e)") == pytest.approx(3 / 7)
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_naming_ceiling_equals_brute_force_over_all_renamings(seed):
+    """The oracle: every permutation of the symbols, kept when it maps each language onto
+    itself; the ceiling is the mean fraction of symbols such a renaming leaves in place."""
+    import itertools
+    import random
+
+    from gstlo_cli.tl.fsm import language, symbols_of
+    from gstlo_cli.tl.sampler import sample_task
+
+    rng = random.Random(seed)
+    symbols = list("abcde")[: rng.choice([3, 4, 5])]
+    fsms = [
+        compile_fsm(sample_task(rng, symbols, rng.randint(2, len(symbols))))
+        for _ in range(rng.choice([1, 1, 2]))
+    ]
+    used = sorted(set().union(*(symbols_of(f) for f in fsms)))
+    langs = [language(f, satisfiable_only=True) for f in fsms]
+    kept = []
+    for perm in itertools.permutations(used):
+        sigma = dict(zip(used, perm, strict=True))
+        if all({tuple(sigma[s] for s in w) for w in lang} == lang for lang in langs):
+            kept.append(sigma)
+    expected = sum(sum(sigma[x] == x for x in used) / len(used) for sigma in kept) / len(kept)
+    assert naming_ceiling(fsms) == pytest.approx(expected)
+    orbits = symbol_orbits(fsms)
+    for x in used:
+        assert orbits[x] == {sigma[x] for sigma in kept}

@@ -220,6 +220,9 @@ def test_a_real_run_s_proven_states_are_letters_and_change_no_learning(tmp_path,
     assert printed.exit_code in (0, 1), printed.output
     assert f"with {on['proven_states']} proven states" in printed.stdout
     assert f"{ends[0]['index']} ({ends[0]['kind']})" in printed.stdout
+    # a|b: no run can tell a from b, and the printed naming says so (matching.naming_ceiling)
+    assert on["naming_ceiling"] == 0.5 and on["naming_accuracy"] <= 0.5
+    assert "(at most 0.50 for these tasks)" in " ".join(printed.stdout.split())
 
 
 def test_kept_proven_states_keep_their_truth_across_a_resume(tmp_path, monkeypatch):

@@ -264,6 +264,7 @@ def _json_summary(summary: dict[str, Any]) -> dict[str, Any]:
         "accuracy",
         "accuracy_rebuilt",
         "naming_accuracy",
+        "naming_ceiling",
         "consistency",
         "env_steps",
         "episodes",
@@ -354,7 +355,13 @@ def _print_result(session, summary: dict[str, Any]) -> None:
             if ends
             else ""
         )
-        + f"  naming accuracy {summary['naming_accuracy']:.2f}  "
+        + f"  naming accuracy {summary['naming_accuracy']:.2f}"
+        + (
+            f" (at most {summary['naming_ceiling']:.2f} for these tasks)"
+            if summary.get("naming_ceiling") is not None and summary["naming_ceiling"] < 1
+            else ""
+        )
+        + "  "
         f"consistency {'-' if consistency is None else f'{consistency:.2f}'}  "
         f"env steps {summary['env_steps']:,}  wall {summary['wall_seconds']:.0f} s  "
         f"run {summary['run_dir']}"

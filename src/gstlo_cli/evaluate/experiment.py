@@ -508,7 +508,7 @@ def aggregate(exp: Experiment, out: Path) -> dict[str, Any]:
         per_method: dict[str, Any] = {}
         for method in exp.methods:
             runs = sorted((Path(out) / panel.name / method).glob("task*-seed*"))
-            entry: dict[str, Any] = {"runs": len(runs)}
+            entry: dict[str, Any] = {"runs": len(runs), "naming_ceiling": naming_ceiling_of(runs)}
             for metric in METRICS:
                 curves = [read_curve(r / "metrics.jsonl", metric) for r in runs]
                 curves = [np.interp(grid, s, v) for s, v in (c for c in curves if c is not None)]
@@ -526,6 +526,24 @@ def aggregate(exp: Experiment, out: Path) -> dict[str, Any]:
             per_method[method] = entry
         result["panels"][panel.name] = per_method
     return result
+
+
+def naming_ceiling_of(runs: Sequence[Path]) -> float | None:
+    """Mean naming ceiling of the runs' tasks (``matching.naming_ceiling``, from each run's
+    ``run.json``): the naming accuracy that perfect runs would score. None without runs."""
+    from gstlo_cli.evaluate.rundir import RunDirError, read_json
+    from gstlo_cli.ground.matching import naming_ceiling
+    from gstlo_cli.tl.fsm import compile_fsm
+
+    values = []
+    for run in runs:
+        try:
+            tasks = read_json(Path(run) / "run.json", "run spec").get("tasks") or []
+        except RunDirError:  # a cell that never started writes none
+            continue
+        if tasks:
+            values.append(naming_ceiling([compile_fsm(t) for t in tasks]))
+    return sum(values) / len(values) if values else None
 
 
 def value_at(agg: dict[str, Any], stats: dict[str, Any], step: float, key: str) -> float:
@@ -663,7 +681,7 @@ def write_report(exp: Experiment, out: Path) -> dict[str, Any]:
                     )
                     for m in METRICS
                 }
-                | {"runs": e["runs"]}
+                | {"runs": e["runs"], "naming_ceiling": e.get("naming_ceiling")}
                 for method, e in methods.items()
             }
             for panel, methods in agg["panels"].items()

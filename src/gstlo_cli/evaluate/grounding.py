@@ -105,6 +105,7 @@ class Session:
         self.grounder = Grounder(self.vec_envs, job.tasks, config, job.seed, self.recorder)
         self.started = time.perf_counter()
         self._matching_cache: tuple[Any, Any] | None = None
+        self._naming_ceiling: float | None = None
         self._ends: list[Any] = []
 
     def close(self) -> None:
@@ -235,6 +236,7 @@ class Session:
             grounding_accuracy,
             match,
             naming_accuracy,
+            naming_ceiling,
             rank,
         )
 
@@ -302,6 +304,9 @@ class Session:
         if not full:
             return result
         result["consistency"] = consistency
+        if self._naming_ceiling is None:  # the tasks never change
+            self._naming_ceiling = naming_ceiling(g.task_fsms)
+        result["naming_ceiling"] = self._naming_ceiling
         result["labeling"] = {
             symbol: self._label_row(symbol, named, candidates, best, truth, ends)
             for symbol in all_symbols

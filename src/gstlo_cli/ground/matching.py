@@ -800,3 +800,94 @@ def extend(
         labelings=labelings,
         scores=scores,
     )
+
+
+def symbol_orbits(task_fsms: Sequence[nx.DiGraph]) -> dict[str, frozenset[str]]:
+    """symbol -> the symbols some renaming that keeps every task's language maps it to.
+
+    A renaming ``sigma`` (a permutation of the tasks' symbols) *keeps* the tasks when
+    ``{sigma(w) : w in L(t)} == L(t)`` for every task ``t`` (satisfiable words only, as in
+    matching). If ``l`` is the true labeling, ``sigma . l`` fits exactly what ``l`` fits, so no
+    run, however complete, can tell ``x`` from ``sigma(x)``: the orbit of ``x`` is the set of
+    symbols its true state can be named as (``l;(w|g)``: ``w`` and ``g`` share one).
+
+    Found by search, one renaming per pair at most: a symbol only goes to one with the same
+    signature (how often it stands at each place of each word length, per task), and a
+    partial renaming on the symbols ``A`` is pruned unless it maps each language read on ``A``
+    alone onto the language read on its image.
+    """
+    symbols = sorted(set().union(*(symbols_of(t) for t in task_fsms))) if task_fsms else []
+    langs = [frozenset(language(t, satisfiable_only=True)) for t in task_fsms]
+    views: dict[frozenset[str], list[frozenset[tuple]]] = {}
+
+    def read_on(keep: frozenset[str]) -> list[frozenset[tuple]]:
+        if keep not in views:
+            views[keep] = [
+                frozenset(tuple(s for s in w if s in keep) for w in lang) for lang in langs
+            ]
+        return views[keep]
+
+    def signature(x: str) -> tuple:
+        parts = []
+        for lang in langs:
+            places: dict[tuple[int, int], int] = {}
+            for w in lang:
+                for i, s in enumerate(w):
+                    if s == x:
+                        places[(len(w), i)] = places.get((len(w), i), 0) + 1
+            parts.append(tuple(sorted(places.items())))
+        return tuple(parts)
+
+    sig = {x: signature(x) for x in symbols}
+
+    def keeps(assign: dict[str, str]) -> bool:
+        source = read_on(frozenset(assign))
+        image = read_on(frozenset(assign.values()))
+        return all(
+            frozenset(tuple(assign[s] for s in w) for w in src) == img
+            for src, img in zip(source, image, strict=True)
+        )
+
+    def renaming_exists(x: str, y: str) -> bool:
+        order = [x, *(s for s in symbols if s != x)]
+
+        def search(i: int, assign: dict[str, str]) -> bool:
+            if i == len(order):
+                return True
+            s = order[i]
+            for t in [y] if i == 0 else symbols:
+                if t in assign.values() or sig[t] != sig[s]:
+                    continue
+                assign[s] = t
+                if keeps(assign) and search(i + 1, assign):
+                    return True
+                del assign[s]
+            return False
+
+        return search(0, {})
+
+    orbit: dict[str, set[str]] = {x: {x} for x in symbols}
+    for i, x in enumerate(symbols):
+        for y in symbols[i + 1 :]:
+            if y in orbit[x] or sig[x] != sig[y]:
+                continue
+            if renaming_exists(x, y):  # orbits are classes: merge the two
+                joined = orbit[x] | orbit[y]
+                for z in joined:
+                    orbit[z] = joined
+    return {x: frozenset(v) for x, v in orbit.items()}
+
+
+def naming_ceiling(task_fsms: Sequence[nx.DiGraph]) -> float:
+    """The naming accuracy of a perfect run: every symbol's true state found and every task's
+    FSM rebuilt whole (DESIGN.md 7's naming accuracy is then bounded by the tasks alone).
+
+    The labelings that fit are then the true one renamed by every ``sigma`` that keeps the
+    tasks (``symbol_orbits``), and a symbol is named right in a fraction ``1 / |orbit|`` of
+    them (orbit-stabiliser), so the ceiling is the mean of ``1 / |orbit(x)|`` over the tasks'
+    symbols: 2/3 for ``l;(w|g)``, 1 for ``a;b``, 1/3 for ``a&b&c``.
+    """
+    orbits = symbol_orbits(task_fsms)
+    if not orbits:
+        return 0.0
+    return sum(1 / len(o) for o in orbits.values()) / len(orbits)
