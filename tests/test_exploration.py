@@ -283,3 +283,21 @@ def test_bad_input_is_named() -> None:
     _, _, extras = ppo.act(obs, ppo.initial_state(2), np.zeros(2, dtype=bool))
     with pytest.raises(ValueError, match="active"):
         ppo.record(obs, np.zeros(2, int), np.zeros(2), np.zeros(2, bool), np.zeros(3, bool), extras)
+
+
+def test_the_gru_takes_appendix_e_s_size_for_the_observation():
+    """64 units for letter/room images, 256 for MiniHack's 160 x 160 (Appendix E), unless set."""
+    from gstlo_cli.learn.config import ConfigError, LearnerConfig
+
+    small = RecurrentPPO((9, 9, 3), 4, PPOConfig(embed_dim=32), seed=0)
+    assert small.hidden_size == 64 and small.policy.gru.hidden_size == 64
+    assert small.initial_state(2).shape == (2, 64)
+    big = RecurrentPPO((160, 160, 3), 8, PPOConfig(embed_dim=32), seed=0)
+    assert big.hidden_size == 256 and big.policy.gru.hidden_size == 256
+    assert RecurrentPPO((160, 160, 3), 8, PPOConfig(**TINY), seed=0).policy.gru.hidden_size == 8
+    # "none" in a run's config.toml, and a bad size is refused by name
+    config = LearnerConfig()
+    assert config.ppo.hidden_size is None and "hidden_size = " in config.to_toml()
+    assert LearnerConfig.from_toml(config.to_toml()).ppo.hidden_size is None
+    with pytest.raises(ConfigError, match="ppo.hidden_size"):
+        LearnerConfig.from_dict({"ppo": {"hidden_size": 0}}).validate()

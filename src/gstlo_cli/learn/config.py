@@ -356,6 +356,8 @@ class LearnerConfig(ConfigFile):
             raise ConfigError("importance.lr", "must be > 0")
         _unit_interval(self.ff, "ff.", ["gamma", "epsilon_guide"])
         _positive(self.ff, "ff.", ["batch_size", "target_update_every"])
+        if self.ppo.hidden_size is not None and self.ppo.hidden_size < 1:
+            raise ConfigError("ppo.hidden_size", "must be >= 1 or none")
 
 
 # -- helpers -------------------------------------------------------------------------------

@@ -58,7 +58,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from gstlo_cli.learn.networks import Arch, ImageEncoder, adam, generator, seeded
+from gstlo_cli.learn.networks import Arch, ImageEncoder, adam, generator, paper_width, seeded
 from gstlo_cli.learn.representation import ObsCache, unique_rows
 
 
@@ -93,8 +93,9 @@ class PPOConfig:
     """Passes over the rollout per update (not in Table I; CleanRL default)."""
     seq_len: int = 64
     """Length of the sequence chunks of truncated back-propagation through time."""
-    hidden_size: int = 64
-    """GRU units: 64 for letter/room, 256 for MiniHack (Appendix E)."""
+    hidden_size: int | None = None
+    """GRU units; None picks Appendix E's: 64 for letter/room, 256 for MiniHack
+    (``networks.paper_width``). Runs before 2026-12-18 wrote 64 for every environment."""
     embed_dim: int = 512
     """CNN embedding size (Appendix E: 512)."""
     arch: Arch = "auto"
@@ -400,6 +401,11 @@ class RecurrentPPO:
             raise ValueError("PPOConfig: seq_len, minibatch_size and steps_per_update must be >= 1")
         self.obs_shape = tuple(int(x) for x in obs_shape)
         self.n_actions = int(n_actions)
+        self.hidden_size = (
+            int(config.hidden_size) if config.hidden_size is not None else paper_width(obs_shape)
+        )
+        if self.hidden_size < 1:
+            raise ValueError(f"PPOConfig: hidden_size must be >= 1, got {self.hidden_size}")
         self.device = torch.device(device)
         self._gen = generator(seed)
         self._seed = seed
@@ -416,7 +422,7 @@ class RecurrentPPO:
         return RecurrentPolicy(
             self.obs_shape,
             self.n_actions,
-            cfg.hidden_size,
+            self.hidden_size,
             cfg.embed_dim,
             cfg.arch,
             cfg.heads_see_embedding,
@@ -426,7 +432,7 @@ class RecurrentPPO:
 
     def initial_state(self, batch_size: int) -> torch.Tensor:
         """Zero GRU state [batch_size, hidden_size]."""
-        return torch.zeros(batch_size, self.config.hidden_size, device=self.device)
+        return torch.zeros(batch_size, self.hidden_size, device=self.device)
 
     def _check_obs(self, obs: np.ndarray, what: str) -> np.ndarray:
         obs = np.asarray(obs)
@@ -455,10 +461,10 @@ class RecurrentPPO:
         obs = self._check_obs(obs, "act")
         b = obs.shape[0]
         start = np.asarray(episode_start, dtype=bool)
-        if start.shape != (b,) or tuple(hidden.shape) != (b, self.config.hidden_size):
+        if start.shape != (b,) or tuple(hidden.shape) != (b, self.hidden_size):
             raise ValueError(
                 f"RecurrentPPO.act: episode_start must be bool [{b}] and hidden "
-                f"[{b}, {self.config.hidden_size}], got {start.shape} and {tuple(hidden.shape)}"
+                f"[{b}, {self.hidden_size}], got {start.shape} and {tuple(hidden.shape)}"
             )
         hidden = hidden.to(self.device)
         dev = self.device

@@ -38,7 +38,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from gstlo_cli.learn.config import ConfigError, ConfigFile
 from gstlo_cli.learn.grounder import MetricsHook, Observer, final_obs, success_bits
-from gstlo_cli.learn.networks import Arch, ImageEncoder
+from gstlo_cli.learn.networks import Arch, ImageEncoder, paper_width
 
 
 @dataclass
@@ -57,8 +57,9 @@ class NaivePPOConfig(ConfigFile):
     max_grad_norm: float = 1.0
     clip_coef: float = 0.2
     epochs: int = 4
-    hidden_size: int = 64
-    """LSTM units (Appendix E's GRU size: 64 letter/room, 256 MiniHack)."""
+    hidden_size: int | None = None
+    """LSTM units; None picks Appendix E's GRU size: 64 letter/room, 256 MiniHack
+    (``networks.paper_width``)."""
     embed_dim: int = 512
     """CNN embedding size (Appendix E)."""
     arch: Arch = "auto"
@@ -67,7 +68,9 @@ class NaivePPOConfig(ConfigFile):
     device: str = "cpu"
 
     def validate(self) -> None:
-        for name in ("steps_per_update", "minibatch_size", "epochs", "hidden_size", "embed_dim"):
+        if self.hidden_size is not None and self.hidden_size < 1:
+            raise ConfigError("hidden_size", f"must be >= 1 or none, got {self.hidden_size!r}")
+        for name in ("steps_per_update", "minibatch_size", "epochs", "embed_dim"):
             if getattr(self, name) < 1:
                 raise ConfigError(name, f"must be >= 1, got {getattr(self, name)!r}")
         if self.metrics_every < 1:
@@ -231,7 +234,11 @@ class NaivePPO:
             policy_kwargs={
                 "features_extractor_class": EncoderExtractor,
                 "features_extractor_kwargs": {"embed_dim": cfg.embed_dim, "arch": cfg.arch},
-                "lstm_hidden_size": cfg.hidden_size,
+                "lstm_hidden_size": (
+                    cfg.hidden_size
+                    if cfg.hidden_size is not None
+                    else paper_width(envs[0].single_observation_space.shape)
+                ),
                 "net_arch": [],
             },
             seed=self.seed,

@@ -24,6 +24,12 @@ Arch = Literal["auto", "small", "nature"]
 SMALL_CNN_MAX_SIDE = 32
 
 
+def paper_width(obs_shape: tuple[int, ...]) -> int:
+    """Appendix E's width for an observation: 64 for letter/room (small images, the state
+    representation and the GRU of ``pi_exp``), 256 for MiniHack (pixel images)."""
+    return 64 if max(obs_shape[:2]) <= SMALL_CNN_MAX_SIDE else 256
+
+
 def small_kernel(side: int) -> int:
     """Kernel size for the stride-1 CNN on a ``side`` x ``side`` image (Appendix E)."""
     for k in (3, 2, 4):

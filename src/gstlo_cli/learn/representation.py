@@ -115,9 +115,9 @@ def resolve_dim(config: RepresentationConfig, obs_shape: tuple[int, int, int]) -
     """The embedding size: ``config.dim`` or the paper's 64 (small images) / 256 (MiniHack)."""
     if config.dim is not None:
         return int(config.dim)
-    from gstlo_cli.learn.networks import SMALL_CNN_MAX_SIDE
+    from gstlo_cli.learn.networks import paper_width
 
-    return 64 if max(obs_shape[:2]) <= SMALL_CNN_MAX_SIDE else 256
+    return paper_width(obs_shape)
 
 
 class RepresentationNet(nn.Module):
