@@ -9,6 +9,7 @@ on another part being finished.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import numpy as np
@@ -292,6 +293,9 @@ def test_kept_proven_states_outlive_their_successes_and_resume_as_the_run_goes(t
     }
     left = {p.obs.tobytes() for p in g.proven_states()}
     assert left and left <= outside  # what S_I does not hold yet is still there
+    # kept states count only while their rule is on (a config changed before a resume)
+    g.config = dataclasses.replace(g.config, end_states=False)
+    assert not [p for p in g.proven_states() if p.kind == "end"]
     off = make_grounder(keep_proven_every=0)
     off.run(1500)
     assert off.kept == [] and not [e for e in off.log if e["event"] == "kept_proven"]

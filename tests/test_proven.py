@@ -275,3 +275,28 @@ def test_the_evaluator_keeps_the_truth_of_kept_states_whose_successes_are_gone(t
     assert rows and all(r["symbols_true"] for r in rows)
     session.close()
     again.close()
+
+
+def test_the_rules_that_need_one_view_per_cell_are_on_in_letter_world_only(tmp_path):
+    """``necessary_states`` left to the environment: on in Letter World, off in Room (keys
+    held make one cell several views), written into the run's config as decided."""
+    import tomllib
+
+    from gstlo_cli.evaluate.grounding import GroundJob, start_run
+    from gstlo_cli.learn.config import LearnerConfig
+
+    assert LearnerConfig().necessary_states is None
+    for env, options, want in (
+        ("letter", {"size": 5, "letters": 2}, True),
+        ("room", {"size": 7, "letters": 3}, False),
+    ):
+        job = GroundJob(env=env, env_options=options, tasks=["a;b"], num_envs=2, steps=10)
+        session = start_run(job, LearnerConfig(), tmp_path / env)
+        try:
+            saved = tomllib.loads((tmp_path / env / "config.toml").read_text())
+            assert saved["necessary_states"] is want and session.config.necessary_states is want
+            assert session.grounder.config.end_states  # end states are exact everywhere
+        finally:
+            session.close()
+    # set by hand, it stays as set
+    assert LearnerConfig(necessary_states=True).for_env("room").necessary_states is True

@@ -93,7 +93,7 @@ class Session:
         from gstlo_cli.learn.grounder import Grounder
 
         self.job = job
-        self.config = config
+        self.config = config = config.for_env(job.env)
         self.paths = Paths(root)
         self.vec_envs = [
             make_vector(job.env, job.num_envs, task, **job.env_options) for task in job.tasks
@@ -527,6 +527,8 @@ def start_run(job: GroundJob, config: Any, root: Path) -> Any:
         raise RunDirError(f"{root}: the run directory exists and is not empty (use --resume)")
     root.mkdir(parents=True, exist_ok=True)
     atomic_write_json(root / "run.json", job.to_json())
+    if hasattr(config, "for_env"):  # what the environment decides is saved as decided
+        config = config.for_env(job.env)
     atomic_write_text(root / "config.toml", config.to_toml())
     return _make_session(job, config, root)
 

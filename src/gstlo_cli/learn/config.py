@@ -140,6 +140,11 @@ def flatten_table(table: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
+#: Environments whose view shows each cell one way (the agent's cell is all that changes), where
+#: the necessary and before-end rules of ``learn.proven`` are exact (``necessary_states``).
+ONE_VIEW_ENVS = ("letter",)
+
+
 @dataclass
 class LearnerConfig(ConfigFile):
     """Hyperparameters of the GSTLO learner (Algorithm 1); defaults follow the paper."""
@@ -241,11 +246,20 @@ class LearnerConfig(ConfigFile):
     with the stored trajectories (``ground.matching.extend``) and join the labeling function,
     but have no FF head (so ``gstlo solve`` cannot go to them). False (with
     ``necessary_states`` false): only the rebuilt FSMs' important states, the paper's method."""
-    necessary_states: bool = True
+    necessary_states: bool | None = None
     """Count as important states too the observations that every stored success of a task
     visits, when there are no more of them than the task has symbols that every word holds,
     and the same for the successes that end at one end state (``learn.proven``: necessary and
-    before-end states; not in the paper); see ``end_states``."""
+    before-end states; not in the paper); see ``end_states``.
+
+    None (the default) picks by environment (``for_env``, which a run applies before it saves
+    its config): on in Letter World, off in Room and MiniHack. The two rules are exact only
+    where each symbol holds at one observation and nothing else is common to the successes.
+    Letter World's view changes with the agent's cell alone. In Room a key held makes one cell
+    several views, and one Room run (``(c|a|d)&(b;e)``, ``ppo.norm_adv = false``, 2026-12-18)
+    took two cells of the way through the green lock as before-end states. In MiniHack the rules
+    took only start views (now refused, ``learn.proven.provable``). Neither rule added a symbol
+    in any Room or MiniHack run measured. A ``Grounder`` given none reads it as off."""
     keep_proven_every: int = 20_000
     """Every this many environment steps the grounder keeps the proven states of the moment
     (``Grounder.kept``, saved in checkpoints): a state proven once stays a subgoal state after
@@ -302,6 +316,13 @@ class LearnerConfig(ConfigFile):
     """pi_exp and recurrent PPO (Section IV-C2, Table I)."""
 
     # -- validation --------------------------------------------------------------------------
+
+    def for_env(self, env: str) -> LearnerConfig:
+        """This config with the settings left to the environment (none) decided for ``env``:
+        ``necessary_states`` on for the environments in ``ONE_VIEW_ENVS``."""
+        if self.necessary_states is None:
+            return dataclasses.replace(self, necessary_states=env in ONE_VIEW_ENVS)
+        return self
 
     def validate(self) -> None:
         """Raise ``ConfigError`` for values out of range (types are checked by ``from_dict``)."""

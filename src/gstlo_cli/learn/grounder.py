@@ -361,13 +361,18 @@ class Grounder:
         then those kept from earlier (``config.keep_proven_every``) that are none of them nor
         in ``S_I``, with their embeddings of now. They change nothing the learner does."""
         out = self._proven_now()
-        if not self.kept:
+        cfg = self.config
+        # only those of the rules on now (a run's config may be changed before a resume)
+        kept = [
+            p for p in self.kept if (cfg.end_states if p.kind == "end" else cfg.necessary_states)
+        ]
+        if not kept:
             return out
         from gstlo_cli.learn.proven import is_known
 
-        sim = self.config.similarity
-        z = self.representation.embed(np.stack([p.obs for p in self.kept]))
-        for p, e in zip(self.kept, z, strict=True):
+        sim = cfg.similarity
+        z = self.representation.embed(np.stack([p.obs for p in kept]))
+        for p, e in zip(kept, z, strict=True):
             if is_known(e, np.concatenate([self._si_emb, *(q.embedding[None] for q in out)]), sim):
                 continue
             out.append(dataclasses.replace(p, embedding=e))

@@ -2,10 +2,12 @@
 
 Not in the paper. Three rules, each needing nothing but the stored observations, the success bit
 and the task formula. End states are exact in any deterministic environment; the other two are
-exact where each symbol holds at one observation (Letter World's egocentric view). Where the
-view shows more than the agent's cell (Room's keys held, MiniHack's eaten objects), one symbol
-holds at several observations, so a necessary or before-end state may also be a cell that
-every route takes with the same view (a doorway); on the checkpoints measured, none was:
+exact where each symbol holds at one observation (Letter World, whose view changes with the
+agent's cell alone). Where the view shows more than the agent's cell (Room's keys held,
+MiniHack's eaten objects), one symbol holds at several observations, so a necessary or
+before-end state may also be a cell that every route takes with the same view (a doorway).
+One Room run took two such cells, so these two rules are on by default in Letter World only
+(``LearnerConfig.necessary_states``, ``for_env``):
 
 - **End states** (``end_states``). A success is an episode whose task completed exactly at its
   last step, and a task's monitor moves only at a state where some symbol holds
