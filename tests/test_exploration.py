@@ -263,7 +263,7 @@ def test_normalised_advantages_move_the_policy_without_any_success() -> None:
     and the same 49 updates move it more than five times as far (about 12 times with this
     seed; module docstring)."""
     moved = {}
-    for norm in (False, True):
+    for norm in (False, True, None):
         ppo = RecurrentPPO(OBS_SHAPE, 3, PPOConfig(**{**TINY, "norm_adv": norm}), seed=0)
         before = _action_probs(ppo)
         res = collect(ppo, Corridor(8, limit=3), 400, guided=0, rng=np.random.default_rng(0))
@@ -271,6 +271,7 @@ def test_normalised_advantages_move_the_policy_without_any_success() -> None:
         moved[norm] = 0.5 * np.abs(_action_probs(ppo) - before).sum(axis=1).max()
     assert moved[False] < 0.005, moved
     assert moved[True] > 5 * moved[False], moved
+    assert moved[None] == moved[True]  # none, where no environment decides it, normalises
 
 
 def test_bad_input_is_named() -> None:

@@ -277,9 +277,10 @@ def test_the_evaluator_keeps_the_truth_of_kept_states_whose_successes_are_gone(t
     again.close()
 
 
-def test_the_rules_that_need_one_view_per_cell_are_on_in_letter_world_only(tmp_path):
-    """``necessary_states`` left to the environment: on in Letter World, off in Room (keys
-    held make one cell several views), written into the run's config as decided."""
+def test_settings_left_to_the_environment_are_decided_and_saved(tmp_path):
+    """``necessary_states`` and ``ppo.norm_adv`` left to the environment (``for_env``):
+    the two rules on in Letter World only (keys held make one Room cell several views), raw
+    advantages in Room only; written into the run's config as decided."""
     import tomllib
 
     from gstlo_cli.evaluate.grounding import GroundJob, start_run
@@ -296,7 +297,17 @@ def test_the_rules_that_need_one_view_per_cell_are_on_in_letter_world_only(tmp_p
             saved = tomllib.loads((tmp_path / env / "config.toml").read_text())
             assert saved["necessary_states"] is want and session.config.necessary_states is want
             assert session.grounder.config.end_states  # end states are exact everywhere
+            assert saved["ppo"]["norm_adv"] is (env != "room")
         finally:
             session.close()
     # set by hand, it stays as set
     assert LearnerConfig(necessary_states=True).for_env("room").necessary_states is True
+    # and pi_exp learns from raw advantages in Room only (learn.config.RAW_ADVANTAGE_ENVS)
+    from gstlo_cli.learn.exploration import PPOConfig
+
+    assert [LearnerConfig().for_env(e).ppo.norm_adv for e in ("letter", "room", "minihack")] == [
+        True,
+        False,
+        True,
+    ]
+    assert LearnerConfig(ppo=PPOConfig(norm_adv=True)).for_env("room").ppo.norm_adv is True

@@ -144,6 +144,11 @@ def flatten_table(table: dict[str, Any], prefix: str = "") -> dict[str, Any]:
 #: the necessary and before-end rules of ``learn.proven`` are exact (``necessary_states``).
 ONE_VIEW_ENVS = ("letter",)
 
+#: Environments where ``pi_exp`` learns from raw advantages (``ppo.norm_adv`` false): Room, where
+#: the successes they bring give more end states (measured: docs/benchmarks.md, "Room with raw
+#: advantages"). Elsewhere advantages are normalised per minibatch (CleanRL's default).
+RAW_ADVANTAGE_ENVS = ("room",)
+
 
 @dataclass
 class LearnerConfig(ConfigFile):
@@ -319,10 +324,15 @@ class LearnerConfig(ConfigFile):
 
     def for_env(self, env: str) -> LearnerConfig:
         """This config with the settings left to the environment (none) decided for ``env``:
-        ``necessary_states`` on for the environments in ``ONE_VIEW_ENVS``."""
-        if self.necessary_states is None:
-            return dataclasses.replace(self, necessary_states=env in ONE_VIEW_ENVS)
-        return self
+        ``necessary_states`` on for the environments in ``ONE_VIEW_ENVS``, ``ppo.norm_adv`` off
+        for those in ``RAW_ADVANTAGE_ENVS``."""
+        out = self
+        if out.necessary_states is None:
+            out = dataclasses.replace(out, necessary_states=env in ONE_VIEW_ENVS)
+        if out.ppo.norm_adv is None:
+            ppo = dataclasses.replace(out.ppo, norm_adv=env not in RAW_ADVANTAGE_ENVS)
+            out = dataclasses.replace(out, ppo=ppo)
+        return out
 
     def validate(self) -> None:
         """Raise ``ConfigError`` for values out of range (types are checked by ``from_dict``)."""

@@ -40,7 +40,11 @@ Decisions where the paper is vague:
   a 9 x 9 run went from 1 % to 76 % success in 80 k steps (entropy 0.34 later). Grounding
   accuracy did not rise: Room, 6 tasks x seed 0, 0.27 both ways; Letter 9 x 9, 6 tasks x seed 0,
   0.71 both ways (per task up to 0.43 apart, either way); the quick setting fell from 1.00 to
-  0.92. So normalisation stays on by default (README, benchmarks).
+  0.92. So normalisation stays on by default (README, benchmarks), except in Room since
+  2026-12-18 (``norm_adv = None`` is decided per environment by ``LearnerConfig.for_env``):
+  with proven states (``learn.proven``), which are read from the successes, the more successes
+  of raw advantages paid there (docs/benchmarks.md, "Room with raw advantages"). A
+  ``RecurrentPPO`` given none normalises.
 
 Speed (the same computation, made cheaper; ``bench/bench_learner.py`` measures it): ``update``
 runs the CNN and the GRU's input projection once per distinct observation of a minibatch, and
@@ -86,7 +90,7 @@ class PPOConfig:
     """PPO ratio clip range (not in Table I; CleanRL default)."""
     clip_vloss: bool = True
     """Clip the value update around the rollout's values (CleanRL default)."""
-    norm_adv: bool = True
+    norm_adv: bool | None = None
     """Normalise advantages within each minibatch (CleanRL default; with a sparse success
     reward it also amplifies the critic's noise: module docstring)."""
     epochs: int = 4
@@ -710,7 +714,7 @@ class RecurrentPPO:
 
                 log_ratio = new_lp - old_lp
                 ratio = log_ratio.exp()
-                if cfg.norm_adv and mb_adv.numel() > 1:
+                if cfg.norm_adv is not False and mb_adv.numel() > 1:
                     mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
                 pg_loss = torch.max(
                     -mb_adv * ratio,
