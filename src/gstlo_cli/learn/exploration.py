@@ -92,7 +92,9 @@ class PPOConfig:
     """Clip the value update around the rollout's values (CleanRL default)."""
     norm_adv: bool | None = None
     """Normalise advantages within each minibatch (CleanRL default; with a sparse success
-    reward it also amplifies the critic's noise: module docstring)."""
+    reward it also amplifies the critic's noise: module docstring). None: a run decides by
+    environment (``LearnerConfig.for_env``: raw advantages in Room only); a ``RecurrentPPO``
+    given none normalises."""
     epochs: int = 4
     """Passes over the rollout per update (not in Table I; CleanRL default)."""
     seq_len: int = 64
