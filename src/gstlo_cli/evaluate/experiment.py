@@ -31,6 +31,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
+import functools
 import io
 import signal
 import threading
@@ -532,8 +533,6 @@ def naming_ceiling_of(runs: Sequence[Path]) -> float | None:
     """Mean naming ceiling of the runs' tasks (``matching.naming_ceiling``, from each run's
     ``run.json``): the naming accuracy that perfect runs would score. None without runs."""
     from gstlo_cli.evaluate.rundir import RunDirError, read_json
-    from gstlo_cli.ground.matching import naming_ceiling
-    from gstlo_cli.tl.fsm import compile_fsm
 
     values = []
     for run in runs:
@@ -542,8 +541,18 @@ def naming_ceiling_of(runs: Sequence[Path]) -> float | None:
         except RunDirError:  # a cell that never started writes none
             continue
         if tasks:
-            values.append(naming_ceiling([compile_fsm(t) for t in tasks]))
+            values.append(_tasks_naming_ceiling(tuple(tasks)))
     return sum(values) / len(values) if values else None
+
+
+@functools.lru_cache(maxsize=256)
+def _tasks_naming_ceiling(tasks: tuple[str, ...]) -> float:
+    """``matching.naming_ceiling`` of these tasks, once: every method and seed of a panel
+    shares its tasks, and the search takes up to seconds for a long conjunction."""
+    from gstlo_cli.ground.matching import naming_ceiling
+    from gstlo_cli.tl.fsm import compile_fsm
+
+    return naming_ceiling([compile_fsm(t) for t in tasks])
 
 
 def value_at(agg: dict[str, Any], stats: dict[str, Any], step: float, key: str) -> float:

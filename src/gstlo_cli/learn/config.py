@@ -320,8 +320,6 @@ class LearnerConfig(ConfigFile):
     ppo: PPOConfig = field(default_factory=PPOConfig)
     """pi_exp and recurrent PPO (Section IV-C2, Table I)."""
 
-    # -- validation --------------------------------------------------------------------------
-
     def for_env(self, env: str) -> LearnerConfig:
         """This config with the settings left to the environment (none) decided for ``env``:
         ``necessary_states`` on for the environments in ``ONE_VIEW_ENVS``, ``ppo.norm_adv`` off
@@ -333,6 +331,8 @@ class LearnerConfig(ConfigFile):
             ppo = dataclasses.replace(out.ppo, norm_adv=env not in RAW_ADVANTAGE_ENVS)
             out = dataclasses.replace(out, ppo=ppo)
         return out
+
+    # -- validation --------------------------------------------------------------------------
 
     def validate(self) -> None:
         """Raise ``ConfigError`` for values out of range (types are checked by ``from_dict``)."""
