@@ -286,7 +286,7 @@ def test_time_limit_truncates():
     flags = [env.step(0)[3] for _ in range(5)]
     assert flags == [False] * 4 + [True]
     assert LetterEnv().max_steps == 100 and LetterEnv(size=7).max_steps == 60
-    assert RoomEnv().max_steps == 200
+    assert RoomEnv().max_steps == 400 and RoomEnv(size=7).max_steps == 162
 
 
 def _identity(m, r, c, held):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -39,3 +41,38 @@ def test_a_failed_save_leaves_the_previous_checkpoint(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.pt"]  # no half file
     with pytest.raises(RunDirError, match="no checkpoint"):
         load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_a_run_saves_its_time_limit_and_keeps_it_when_the_default_changes(tmp_path, monkeypatch):
+    """``run.json`` holds the time limit the run started with (Room's default changed from 200
+    to 400 steps on 2026-12-21): resuming builds the same environment whatever the default is
+    now, a run saved before the change (no limit in its ``run.json``) resumes at the old
+    default, and a limit given by hand is kept as given."""
+    from gstlo_cli.envs import room
+    from gstlo_cli.evaluate.grounding import GroundJob, read_json, resume_run, start_run
+    from gstlo_cli.learn.config import LearnerConfig
+
+    job = GroundJob(env="room", env_options={"size": 7, "letters": 3}, tasks=["a;b"], num_envs=2)
+    session = start_run(job, LearnerConfig(), tmp_path / "run")
+    session.close()
+    saved = read_json(tmp_path / "run" / "run.json", "run description")
+    assert saved["env_options"] == {"size": 7, "letters": 3, "max_steps": 162}
+    monkeypatch.setattr(room, "default_max_steps", lambda size: 7)
+    resumed = resume_run(tmp_path / "run")
+    try:
+        assert resumed.evaluator_env.unwrapped.max_steps == 162
+        assert resumed.vec_envs[0].core.max_steps == 162  # what the learner steps
+    finally:
+        resumed.close()
+    # a run.json of a run started before the change holds no limit: it ran at the old default
+    path = tmp_path / "run" / "run.json"
+    old = {**saved, "env_options": {"size": 7, "letters": 3}}
+    path.write_text(json.dumps(old))
+    resumed = resume_run(tmp_path / "run")
+    try:
+        assert resumed.evaluator_env.unwrapped.max_steps == 81
+    finally:
+        resumed.close()
+    given = GroundJob(env="room", env_options={"size": 7, "max_steps": 33}, tasks=["a"], num_envs=2)
+    start_run(given, LearnerConfig(), tmp_path / "given").close()
+    assert read_json(tmp_path / "given" / "run.json", "x")["env_options"]["max_steps"] == 33

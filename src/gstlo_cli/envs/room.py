@@ -20,8 +20,16 @@ row and column through the middle into four rooms. Registered as ``gstlo/Room-v0
 - Labels: ``frozenset({x})`` while the agent stands on letter ``x``.
 - Reward 0, never terminated; truncated after ``max_steps``.
 
-Decision: the default time limit is ``round(200 * n**2 / 121)`` (200 for 11 x 11): the walls and
-the key detours make paths about twice as long as in the 9 x 9 Letter World.
+Decision: the default time limit is ``round(400 * n**2 / 121)`` steps (400 for 11 x 11; the paper
+gives none). It was 200 until 2026-12-21. On the 11 x 11 map of layout seed 0 the fewest steps
+that complete the benchmark's six tasks from a start cell average 9.5 to 31.8 (at most 43), yet
+uniform random actions complete the two hardest, ``(a&d;c)&(b;e)`` and ``e&(a;d&c;b)``, in
+0.075 % and 0.33 % of 200-step episodes: 3.8 and 16 successes per million steps, against 39 and
+121 at 400 and 188 and 321 at 800 (4,000 x 200 / limit episodes each). Eq. 5 needs successes,
+and at 200 steps these two tasks found no important state in 2 M steps. The GSTLO learner on
+the six tasks with seed 0, 2 M steps: 0.70 at 400 against 0.63 at 200 (2 tasks higher, 4 equal,
+none lower; docs/benchmarks.md, "Room's time limit"). ``max_steps`` changes it. Letter World
+keeps its own limit, where longer episodes were measured to hurt (``envs.letter``).
 """
 
 from __future__ import annotations
@@ -51,6 +59,12 @@ MAX_LAYOUT_TRIES = 1000
 
 
 def default_max_steps(size: int) -> int:
+    return max(1, round(400 * size * size / 121))
+
+
+def default_max_steps_before_2026_12_21(size: int) -> int:
+    """The default time limit until 2026-12-21, with which runs whose ``run.json`` holds no
+    ``max_steps`` were made (``evaluate.grounding.GroundJob.from_json``)."""
     return max(1, round(200 * size * size / 121))
 
 

@@ -64,7 +64,16 @@ class GroundJob:
         if data.get("format") != RUN_FORMAT:
             raise RunDirError(f"not a gstlo run (run.json format is not {RUN_FORMAT!r})")
         fields = {f.name for f in dataclasses.fields(cls)}
-        return cls(**{k: v for k, v in data.items() if k in fields})
+        job = cls(**{k: v for k, v in data.items() if k in fields})
+        if job.env == "room" and "max_steps" not in job.env_options:
+            # Every run started since 2026-12-21 saves its time limit (``start_run``); one that
+            # holds none was started before, when Room's default was half today's.
+            from gstlo_cli.envs.room import default_max_steps_before_2026_12_21 as old_limit
+
+            size = job.env_options.get("size", 11)
+            if isinstance(size, int) and not isinstance(size, bool):
+                job.env_options = {**job.env_options, "max_steps": old_limit(size)}
+        return job
 
 
 class Paths:
@@ -530,7 +539,14 @@ def start_run(job: GroundJob, config: Any, root: Path) -> Any:
     if hasattr(config, "for_env"):  # what the environment decides is saved as decided
         config = config.for_env(job.env)
     atomic_write_text(root / "config.toml", config.to_toml())
-    return _make_session(job, config, root)
+    session = _make_session(job, config, root)
+    # The environment's time limit is saved as decided too, so that a later change of a
+    # default (Room's, 2026-12-21) does not change a run when it is resumed.
+    limit = getattr(session.evaluator_env.unwrapped, "max_steps", None)
+    if "max_steps" not in job.env_options and isinstance(limit, int):
+        job.env_options = {**job.env_options, "max_steps": limit}
+        atomic_write_json(root / "run.json", job.to_json())
+    return session
 
 
 def load_run_spec(root: Path) -> tuple[GroundJob, Any]:
