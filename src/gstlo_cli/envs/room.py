@@ -27,9 +27,11 @@ uniform random actions complete the two hardest, ``(a&d;c)&(b;e)`` and ``e&(a;d&
 0.075 % and 0.33 % of 200-step episodes: 3.8 and 16 successes per million steps, against 39 and
 121 at 400 and 188 and 321 at 800 (4,000 x 200 / limit episodes each). Eq. 5 needs successes,
 and at 200 steps these two tasks found no important state in 2 M steps. The GSTLO learner on
-the six tasks with seed 0, 2 M steps: 0.70 at 400 against 0.63 at 200 (2 tasks higher, 4 equal,
-none lower; docs/benchmarks.md, "Room's time limit"). ``max_steps`` changes it. Letter World
-keeps its own limit, where longer episodes were measured to hurt (``envs.letter``).
+the six tasks with seed 0, 2 M steps: 0.73 at 400 against 0.63 at 200 (3 tasks higher, 3 equal,
+none lower; docs/benchmarks.md, "Room's time limit"), and the two hardest tasks found important
+states of their own. ``max_steps`` changes it; a run saves the limit it starts with in its
+``run.json``. Letter World keeps its own limit, where longer episodes were measured to hurt
+(``envs.letter``).
 """
 
 from __future__ import annotations
