@@ -9,6 +9,11 @@ succeeded, the rule-of-three 95 % upper bound ``3 / episodes``; JSON, with the m
 
     .venv/bin/python bench/bench_random_success.py --setting minihack --episodes 800
     .venv/bin/python bench/bench_random_success.py --setting room --tasks 6
+    .venv/bin/python bench/bench_random_success.py --setting minihack --max-steps 800 --episodes 200
+
+A time limit changes both the rate per episode and the episodes a budget of environment steps
+holds, so compare limits by ``successes_per_million_steps`` (and give each limit the same steps:
+``--episodes`` in inverse proportion to ``--max-steps``).
 
 Not a test. The learner is not involved; this uses the environments' own success bit
 (``Grounder``'s ``success_bits``) and nothing else.
@@ -70,6 +75,7 @@ def random_success(env_name: str, options: dict, task: str, episodes: int, seed:
         "rate": successes / done,
         "mean_episode_length": float(np.mean(ended_lengths)),
         "env_steps": steps,
+        "successes_per_million_steps": successes / steps * 1e6,
         "wall_seconds": round(wall, 1),
     }
     if successes == 0:
@@ -83,22 +89,35 @@ def main() -> None:
     parser.add_argument("--tasks", type=int, default=6, help="the first N tasks of the protocol")
     parser.add_argument("--episodes", type=int, default=800, help="episodes per task")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--max-steps",
+        type=int,
+        default=None,
+        help="the environment's time limit (its max_steps option); default: the environment's",
+    )
     args = parser.parse_args()
     if args.tasks < 1 or args.episodes < 1:
         sys.stderr.write("bench_random_success: --tasks and --episodes must be >= 1\n")
         raise SystemExit(2)
+    if args.max_steps is not None and args.max_steps < 1:
+        sys.stderr.write("bench_random_success: --max-steps must be >= 1\n")
+        raise SystemExit(2)
     from gstlo_cli.evaluate import experiment as ex
 
     env_name, options = SETTINGS[args.setting]
+    # the tasks are drawn from the map's symbols alone, so the time limit leaves them as they are
+    run_options = dict(options)
+    if args.max_steps is not None:
+        run_options["max_steps"] = args.max_steps
     panel = ex.Panel(args.setting, env_name, options)
     exp = ex.Experiment(panels=[panel], methods=["gstlo"], tasks=args.tasks, seeds=1, steps=1)
     tasks = ex.panel_tasks(exp, panel)
-    rows = [random_success(env_name, options, t, args.episodes, args.seed) for t in tasks]
+    rows = [random_success(env_name, run_options, t, args.episodes, args.seed) for t in tasks]
     report = {
         "benchmark": "random_success",
         "setting": args.setting,
         "env": env_name,
-        "env_options": options,
+        "env_options": run_options,
         "seed": args.seed,
         "tasks": rows,
         "tasks_never_completed": sum(r["successes"] == 0 for r in rows),
