@@ -278,9 +278,10 @@ def test_the_evaluator_keeps_the_truth_of_kept_states_whose_successes_are_gone(t
 
 
 def test_settings_left_to_the_environment_are_decided_and_saved(tmp_path):
-    """``necessary_states`` and ``ppo.norm_adv`` left to the environment (``for_env``):
-    the two rules on in Letter World only (keys held make one Room cell several views), raw
-    advantages in Room only; written into the run's config as decided."""
+    """``necessary_states``, ``ppo.norm_adv``, ``similarity`` and
+    ``representation.positive_pairs`` left to the environment (``for_env``): the two rules on in
+    Letter World only (keys held make one Room cell several views), raw advantages and merged
+    copies in Room only; written into the run's config as decided."""
     import tomllib
 
     from gstlo_cli.evaluate.grounding import GroundJob, start_run
@@ -298,6 +299,12 @@ def test_settings_left_to_the_environment_are_decided_and_saved(tmp_path):
             assert saved["necessary_states"] is want and session.config.necessary_states is want
             assert session.grounder.config.end_states  # end states are exact everywhere
             assert saved["ppo"]["norm_adv"] is (env != "room")
+            # copies merged in Room only (learn.config.COPY_ENVS), the learner built with them
+            assert saved["similarity"] == (0.75 if env == "room" else 0.9)
+            pairs = "static_swap" if env == "room" else "augment"
+            assert saved["representation"]["positive_pairs"] == pairs
+            assert session.grounder.config.similarity == saved["similarity"]
+            assert session.grounder.representation.config.positive_pairs == pairs
         finally:
             session.close()
     # set by hand, it stays as set
@@ -311,3 +318,13 @@ def test_settings_left_to_the_environment_are_decided_and_saved(tmp_path):
         True,
     ]
     assert LearnerConfig(ppo=PPOConfig(norm_adv=True)).for_env("room").ppo.norm_adv is True
+    # similarity and the InfoNCE pairs: set by hand they stay; left open without an
+    # environment (a Grounder built on any vector environment) they take the general values
+    from gstlo_cli.learn.representation import RepresentationConfig
+
+    assert LearnerConfig(similarity=0.9).for_env("room").similarity == 0.9
+    aug = LearnerConfig(representation=RepresentationConfig(positive_pairs="augment"))
+    assert aug.for_env("room").representation.positive_pairs == "augment"
+    general = LearnerConfig().resolved()
+    assert (general.similarity, general.representation.positive_pairs) == (0.9, "augment")
+    assert LearnerConfig().for_env("minihack").similarity == 0.9

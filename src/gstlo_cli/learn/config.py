@@ -149,6 +149,15 @@ ONE_VIEW_ENVS = ("letter",)
 #: advantages"). Elsewhere advantages are normalised per minibatch (CleanRL's default).
 RAW_ADVANTAGE_ENVS = ("room",)
 
+#: Environments whose whole-map view makes one cell several images (a key picked up, a lock
+#: opened), where the copies of a state are merged: ``similarity`` is ``COPY_SIMILARITY`` and
+#: ``f_theta`` learns from ``static_swap`` pairs (``representation.positive_pairs``). Measured in
+#: Room side by side (docs/benchmarks.md, "Copies merged in Room"). Elsewhere ``similarity`` is
+#: ``GENERAL_SIMILARITY`` and the pairs are "augment".
+COPY_ENVS = ("room",)
+GENERAL_SIMILARITY = 0.9
+COPY_SIMILARITY = 0.75
+
 
 @dataclass
 class LearnerConfig(ConfigFile):
@@ -177,8 +186,11 @@ class LearnerConfig(ConfigFile):
     difference -0.10, 95 % bootstrap interval -0.21 to +0.04; 2 higher, 3 equal, 7 lower) with
     fewer important states (105 against 128). On MiniHack the choice of a period costs about
     25 s (embedding the cut positives; docs/benchmarks.md)."""
-    similarity: float = 0.9
-    """kappa of eq. 7 and of pre_FR: cosine similarity of f_theta at which two states are one."""
+    similarity: float | None = None
+    """kappa of eq. 7 and of pre_FR: cosine similarity of f_theta at which two states are one.
+    None: decided by the environment (``for_env``): ``COPY_SIMILARITY`` (0.75) in ``COPY_ENVS``
+    (Room, since 2026-12-22), ``GENERAL_SIMILARITY`` (0.9) elsewhere and wherever no
+    environment decides (``resolved``)."""
     pre_fr: bool = True
     """pre_FR of eq. 6; False uses whole trajectories (Baseline-1 of the ablations)."""
     exploration: Exploration = "ppo"
@@ -323,13 +335,34 @@ class LearnerConfig(ConfigFile):
     def for_env(self, env: str) -> LearnerConfig:
         """This config with the settings left to the environment (none) decided for ``env``:
         ``necessary_states`` on for the environments in ``ONE_VIEW_ENVS``, ``ppo.norm_adv`` off
-        for those in ``RAW_ADVANTAGE_ENVS``."""
+        for those in ``RAW_ADVANTAGE_ENVS``, ``similarity`` and ``representation.positive_pairs``
+        for copies merged in ``COPY_ENVS``."""
         out = self
+        copies = env in COPY_ENVS
+        if out.similarity is None:
+            sim = COPY_SIMILARITY if copies else GENERAL_SIMILARITY
+            out = dataclasses.replace(out, similarity=sim)
+        if out.representation.positive_pairs is None:
+            pairs = "static_swap" if copies else "augment"
+            rep = dataclasses.replace(out.representation, positive_pairs=pairs)
+            out = dataclasses.replace(out, representation=rep)
         if out.necessary_states is None:
             out = dataclasses.replace(out, necessary_states=env in ONE_VIEW_ENVS)
         if out.ppo.norm_adv is None:
             ppo = dataclasses.replace(out.ppo, norm_adv=env not in RAW_ADVANTAGE_ENVS)
             out = dataclasses.replace(out, ppo=ppo)
+        return out
+
+    def resolved(self) -> LearnerConfig:
+        """This config with ``similarity`` and ``representation.positive_pairs`` that no
+        environment decided (None) at their general values: for a learner built without
+        ``for_env`` (the library's ``Grounder`` on any vector environment)."""
+        out = self
+        if out.similarity is None:
+            out = dataclasses.replace(out, similarity=GENERAL_SIMILARITY)
+        if out.representation.positive_pairs is None:
+            rep = dataclasses.replace(out.representation, positive_pairs="augment")
+            out = dataclasses.replace(out, representation=rep)
         return out
 
     # -- validation --------------------------------------------------------------------------
@@ -348,7 +381,9 @@ class LearnerConfig(ConfigFile):
             raise ConfigError("node_turn_steps", "must be >= 0 (0 turns it off)")
         if self.restart_unmatched < 0:
             raise ConfigError("restart_unmatched", "must be >= 0 (0 turns it off)")
-        _unit_interval(self, "", ["similarity", "leaf_fraction"])
+        _unit_interval(self, "", ["leaf_fraction"])
+        if self.similarity is not None:
+            _unit_interval(self, "", ["similarity"])
         if self.ff_final_updates < 0:
             raise ConfigError("ff_final_updates", "must be >= 0")
         if self.max_important_states is not None and self.max_important_states < 1:
@@ -358,7 +393,9 @@ class LearnerConfig(ConfigFile):
         _choice(self, "", "fully_discovered", ("candidates", "next_states"))
         r = self.representation
         _choice(r, "representation.", "kind", ("infonce", "pixels"))
-        _choice(r, "representation.", "positive_pairs", ("augment", "temporal", "static_swap"))
+        if r.positive_pairs is not None:
+            pairs = ("augment", "temporal", "static_swap")
+            _choice(r, "representation.", "positive_pairs", pairs)
         _unit_interval(r, "representation.", ["swap_fraction"])
         if not 0 <= r.static_tolerance <= 255:
             raise ConfigError("representation.static_tolerance", "must be in 0..255")

@@ -217,7 +217,8 @@ class Grounder:
     ) -> None:
         from gstlo_cli.tl import compile_fsm, language, symbols_of
 
-        self.config = cfg = config if config is not None else LearnerConfig()
+        cfg = (config if config is not None else LearnerConfig()).resolved()
+        self.config = cfg
         cfg.validate()
         envs = list(vec_env) if isinstance(vec_env, list | tuple) else [vec_env]
         tasks = [str(t) for t in tasks]

@@ -42,7 +42,11 @@ come closer but mostly stay under ``similarity`` = 0.9 (0.76 to 0.87 in the run 
 accuracy 0.80 as without it; with the masking too, ``a``, ``b`` and ``c`` were held twice
 at 850 k steps). With ``similarity = 0.75`` that run kept one copy and found ``e`` for the
 first time, but the 6 tasks' mean accuracy was 0.23 against 0.27 by default, so the default
-stays "augment".
+stayed "augment". At the Room default of 2026-12-22 (400-step episodes, raw advantages, proven
+states) the two together gave 0.80 against 0.67 on the 6 tasks of seed 4 (3 higher, 3 equal)
+and 0.80 against 0.40 on ``e&(a;d&c;b)`` with seed 3 too: since then Room decides
+"static_swap" and ``similarity = 0.75`` (``LearnerConfig.for_env``, ``COPY_ENVS``), and every
+other environment "augment" and 0.9.
 
 In an egocentric view (Letter World) every step shifts the image, so the pixels static in a
 step are the uniform floor, which a donor's static pixels match: a swap changed no pixel on a
@@ -59,7 +63,7 @@ through it.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -84,10 +88,12 @@ class RepresentationConfig:
     """Size of the CNN embedding before the projection to ``dim`` (Appendix E: 512)."""
     arch: Arch = "auto"
     """CNN family of Appendix E ("auto" picks by observation size)."""
-    positive_pairs: PositivePairs = "augment"
+    positive_pairs: PositivePairs | None = None
     """How InfoNCE positives are made: "augment" (noisy views), "temporal" (successor) or
     "static_swap" (noisy views whose pixels left unchanged by the step come from another
-    observation of the batch; module docstring)."""
+    observation of the batch; module docstring). None: decided by the environment
+    (``LearnerConfig.for_env``: "static_swap" in Room since 2026-12-22, "augment" elsewhere); a
+    ``Representation`` given None uses "augment"."""
     swap_fraction: float = 1.0
     """"static_swap": probability that a pixel static in anchor and donor comes from the donor."""
     static_copies_negative: bool = False
@@ -223,7 +229,10 @@ class Representation:
         device: str | torch.device = "cpu",
         seed: int = 0,
     ) -> None:
-        self.config = config = config if config is not None else RepresentationConfig()
+        config = config if config is not None else RepresentationConfig()
+        if config.positive_pairs is None:  # no environment decided (LearnerConfig.for_env)
+            config = replace(config, positive_pairs="augment")
+        self.config = config
         self.obs_shape = tuple(int(x) for x in obs_shape)
         self.dim = resolve_dim(config, self.obs_shape)
         self.device = torch.device(device)
