@@ -7,29 +7,29 @@ features ``phi_d`` of the FF heads (Appendix A) and to tell whether a candidate 
 ``S_I``.
 
 Decision (the paper names InfoNCE and nothing else): the positive pair of an anchor is
-``positive_pairs = "augment"`` (default) two views of the same observation, each with independent
-pixel noise of standard deviation ``augment_noise`` (instance discrimination: every other
-observation of the batch is a negative, which is what a similarity threshold needs: distinct
-states far apart, noisy copies of one state together); or ``"temporal"``: the observation and its
-successor in the trajectory (CPC-style; makes neighbouring cells similar, which blurs the
-threshold, kept for comparison); or ``"static_swap"``: two noisy views of the observation in
-which the pixels that the step does *not* change are taken from another observation of the
-batch (below). Identical observations drawn twice into one batch are masked out of each other's
-negatives.
+``positive_pairs = "augment"`` (the default outside Room) two views of the same observation,
+each with independent pixel noise of standard deviation ``augment_noise`` (instance
+discrimination: every other observation of the batch is a negative, which is what a similarity
+threshold needs: distinct states far apart, noisy copies of one state together); or
+``"temporal"``: the observation and its successor in the trajectory (CPC-style; makes
+neighbouring cells similar, which blurs the threshold, kept for comparison); or
+``"static_swap"``: two noisy views of the observation in which the pixels that the step does
+*not* change are taken from another observation of the batch (below). Identical observations
+drawn twice into one batch are masked out of each other's negatives.
 
-``"static_swap"`` (2026-12-16; off by default): where the view is the whole map (Room,
-MiniHack), the same cell with a key picked up or a lock opened is another image, a few pixels
-away, and instance discrimination put such copies about as far apart as two neighbouring cells
-(cosine -0.15 to 0.86, mean 0.60, on the 264 (cell, keys) states of an 11 x 11 Room after 400
-steps on 300 random walks; neighbouring cells -0.46 to 0.92, mean 0.18): ``S_I`` then held the
-same letter up to four times. What tells the agent's cell from the rest of the map needs no
+``"static_swap"`` (2026-12-16; Room's default since 2026-12-22): where the view is the whole map
+(Room, MiniHack), the same cell with a key picked up or a lock opened is another image, a few
+pixels away, and instance discrimination put such copies about as far apart as two neighbouring
+cells (cosine -0.15 to 0.86, mean 0.60, on the 264 (cell, keys) states of an 11 x 11 Room after
+400 steps on 300 random walks; neighbouring cells -0.46 to 0.92, mean 0.18): ``S_I`` then held
+the same letter up to four times. What tells the agent's cell from the rest of the map needs no
 label: it is what the step changes. Each anchor ``s_t`` comes with its successor ``s_{t+1}``; a
 pixel is *moving* when some channel differs by more than ``static_tolerance`` between them (the
 agent's old and new cell), and *static* otherwise. Each view takes every pixel that is static in
-both the anchor and a donor (a random permutation of the batch) from the donor, with
-probability ``swap_fraction``, and keeps the moving ones. Rows whose step changed nothing (a
-bump into a wall) are left as they are. The network so learns to ignore what the step leaves
-alone (keys, locks, eaten objects elsewhere) and to keep what it moves. On the same Room data
+both the anchor and a donor (a random permutation of the batch) from the donor, with probability
+``swap_fraction``, and keeps the moving ones. Rows whose step changed nothing (a bump into a
+wall) are left as they are. The network so learns to ignore what the step leaves alone (keys,
+locks, eaten objects elsewhere) and to keep what it moves. On the same Room data
 (``swap_fraction = 1``, views only): copies 0.61 to 0.98, mean 0.91 (74 % of the pairs >= 0.9),
 neighbours -0.42 to 0.69. Two copies drawn into one batch are still each other's negatives,
 though, so unless ``static_copies_negative``, anchors that agree on every pixel that either
