@@ -337,15 +337,7 @@ class LearnerConfig(ConfigFile):
         ``necessary_states`` on for the environments in ``ONE_VIEW_ENVS``, ``ppo.norm_adv`` off
         for those in ``RAW_ADVANTAGE_ENVS``, ``similarity`` and ``representation.positive_pairs``
         for copies merged in ``COPY_ENVS``."""
-        out = self
-        copies = env in COPY_ENVS
-        if out.similarity is None:
-            sim = COPY_SIMILARITY if copies else GENERAL_SIMILARITY
-            out = dataclasses.replace(out, similarity=sim)
-        if out.representation.positive_pairs is None:
-            pairs = "static_swap" if copies else "augment"
-            rep = dataclasses.replace(out.representation, positive_pairs=pairs)
-            out = dataclasses.replace(out, representation=rep)
+        out = self._copies_decided(merge=env in COPY_ENVS)
         if out.necessary_states is None:
             out = dataclasses.replace(out, necessary_states=env in ONE_VIEW_ENVS)
         if out.ppo.norm_adv is None:
@@ -357,11 +349,18 @@ class LearnerConfig(ConfigFile):
         """This config with ``similarity`` and ``representation.positive_pairs`` that no
         environment decided (None) at their general values: for a learner built without
         ``for_env`` (the library's ``Grounder`` on any vector environment)."""
+        return self._copies_decided(merge=False)
+
+    def _copies_decided(self, merge: bool) -> LearnerConfig:
+        """``similarity`` and ``representation.positive_pairs`` left open (None) decided:
+        copies merged (``COPY_ENVS``) or not."""
         out = self
         if out.similarity is None:
-            out = dataclasses.replace(out, similarity=GENERAL_SIMILARITY)
+            sim = COPY_SIMILARITY if merge else GENERAL_SIMILARITY
+            out = dataclasses.replace(out, similarity=sim)
         if out.representation.positive_pairs is None:
-            rep = dataclasses.replace(out.representation, positive_pairs="augment")
+            pairs = "static_swap" if merge else "augment"
+            rep = dataclasses.replace(out.representation, positive_pairs=pairs)
             out = dataclasses.replace(out, representation=rep)
         return out
 
