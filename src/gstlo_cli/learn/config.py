@@ -25,7 +25,11 @@ from typing import Any, Literal, get_args, get_origin, get_type_hints
 from gstlo_cli.learn.exploration import PPOConfig
 from gstlo_cli.learn.first_occupancy import FFConfig
 from gstlo_cli.learn.importance import ImportanceConfig
-from gstlo_cli.learn.representation import RepresentationConfig
+from gstlo_cli.learn.representation import (
+    GENERAL_POSITIVE_PAIRS,
+    PositivePairs,
+    RepresentationConfig,
+)
 
 Exploration = Literal["ppo", "random"]
 Guidance = Literal["ff", "none", "options"]
@@ -153,10 +157,11 @@ RAW_ADVANTAGE_ENVS = ("room",)
 #: opened), where the copies of a state are merged: ``similarity`` is ``COPY_SIMILARITY`` and
 #: ``f_theta`` learns from ``static_swap`` pairs (``representation.positive_pairs``). Measured in
 #: Room side by side (docs/benchmarks.md, "Copies merged in Room"). Elsewhere ``similarity`` is
-#: ``GENERAL_SIMILARITY`` and the pairs are "augment".
+#: ``GENERAL_SIMILARITY`` and the pairs ``representation.GENERAL_POSITIVE_PAIRS`` ("augment").
 COPY_ENVS = ("room",)
 GENERAL_SIMILARITY = 0.9
 COPY_SIMILARITY = 0.75
+COPY_POSITIVE_PAIRS = "static_swap"
 
 
 @dataclass
@@ -359,7 +364,7 @@ class LearnerConfig(ConfigFile):
             sim = COPY_SIMILARITY if merge else GENERAL_SIMILARITY
             out = dataclasses.replace(out, similarity=sim)
         if out.representation.positive_pairs is None:
-            pairs = "static_swap" if merge else "augment"
+            pairs = COPY_POSITIVE_PAIRS if merge else GENERAL_POSITIVE_PAIRS
             rep = dataclasses.replace(out.representation, positive_pairs=pairs)
             out = dataclasses.replace(out, representation=rep)
         return out
@@ -393,8 +398,7 @@ class LearnerConfig(ConfigFile):
         r = self.representation
         _choice(r, "representation.", "kind", ("infonce", "pixels"))
         if r.positive_pairs is not None:
-            pairs = ("augment", "temporal", "static_swap")
-            _choice(r, "representation.", "positive_pairs", pairs)
+            _choice(r, "representation.", "positive_pairs", get_args(PositivePairs))
         _unit_interval(r, "representation.", ["swap_fraction"])
         if not 0 <= r.static_tolerance <= 255:
             raise ConfigError("representation.static_tolerance", "must be in 0..255")

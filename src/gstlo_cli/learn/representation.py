@@ -76,6 +76,11 @@ PositivePairs = Literal["augment", "temporal", "static_swap"]
 RepresentationKind = Literal["infonce", "pixels"]
 
 
+#: InfoNCE pairs where no environment decides them (``RepresentationConfig.positive_pairs``
+#: None): the general value, also ``LearnerConfig``'s outside ``COPY_ENVS``.
+GENERAL_POSITIVE_PAIRS: PositivePairs = "augment"
+
+
 @dataclass
 class RepresentationConfig:
     """Hyperparameters of ``f_theta`` (Section IV-C1, Appendix E)."""
@@ -231,7 +236,7 @@ class Representation:
     ) -> None:
         config = config if config is not None else RepresentationConfig()
         if config.positive_pairs is None:  # no environment decided (LearnerConfig.for_env)
-            config = replace(config, positive_pairs="augment")
+            config = replace(config, positive_pairs=GENERAL_POSITIVE_PAIRS)
         self.config = config
         self.obs_shape = tuple(int(x) for x in obs_shape)
         self.dim = resolve_dim(config, self.obs_shape)
