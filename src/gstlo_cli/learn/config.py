@@ -161,7 +161,7 @@ RAW_ADVANTAGE_ENVS = ("room",)
 COPY_ENVS = ("room",)
 GENERAL_SIMILARITY = 0.9
 COPY_SIMILARITY = 0.75
-COPY_POSITIVE_PAIRS = "static_swap"
+COPY_POSITIVE_PAIRS: PositivePairs = "static_swap"
 
 
 @dataclass
