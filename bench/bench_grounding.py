@@ -12,7 +12,9 @@ JSON with the mean accuracy at the budget, the target, and the machine.
 The full settings are cluster-sized (30 runs of 1-2 M steps): pass `--ray ADDRESS`, or
 `--workers N` on a bigger machine; `--tasks N --seeds M` runs the first part of the grid (the
 same tasks and seeds as the full one) and says so in the JSON; a later call with more tasks or
-seeds and the same `--out` runs only the cells it adds.
+seeds and the same `--out` runs only the cells it adds. The protocol's maps are those of layout
+seed 0; `--layout-seed N` runs the same tasks and seeds on another map of the environment
+(the JSON's `protocol` then says "another map", and `layout_seed` which).
 
 Two learner settings side by side: `--config A.toml` sets the learner's hyperparameters (the
 keys to change, as `gstlo ground --config` takes them), and `--against B.toml` (or `default`)
@@ -60,6 +62,12 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=None, help="fewer seeds (part of the grid)")
     parser.add_argument("--config", type=Path, default=None, help="learner config (TOML)")
     parser.add_argument(
+        "--layout-seed",
+        type=int,
+        default=None,
+        help="another map of the setting's environment (its layout_seed option; default 0)",
+    )
+    parser.add_argument(
         "--against",
         default=None,
         help="a second learner config (TOML, or 'default') run side by side and compared",
@@ -71,6 +79,8 @@ def main() -> None:
     for flag, value in (("--tasks", args.tasks), ("--seeds", args.seeds)):
         if value is not None:
             extra[extra.index(flag) + 1] = str(value)
+    if args.layout_seed is not None:
+        extra += ["--layout-seed", str(args.layout_seed)]
     budget = args.steps or budget
     out = args.out or Path("results") / f"bench-grounding-{args.setting}"
     arms = {"a": args.config}
@@ -116,7 +126,10 @@ def main() -> None:
     report = {
         "benchmark": "grounding",
         "setting": args.setting,
-        "protocol": "full" if extra == full else "part of the grid",
+        "protocol": "another map"
+        if args.layout_seed is not None
+        else ("full" if extra == full else "part of the grid"),
+        "layout_seed": args.layout_seed if args.layout_seed is not None else 0,
         "wall_seconds": wall,
         "target_accuracy": target,
     }

@@ -95,6 +95,12 @@ def main() -> None:
         default=None,
         help="the environment's time limit (its max_steps option); default: the environment's",
     )
+    parser.add_argument(
+        "--layout-seed",
+        type=int,
+        default=None,
+        help="another map of the setting's environment (its layout_seed option; default 0)",
+    )
     args = parser.parse_args()
     if args.tasks < 1 or args.episodes < 1:
         sys.stderr.write("bench_random_success: --tasks and --episodes must be >= 1\n")
@@ -102,13 +108,19 @@ def main() -> None:
     if args.max_steps is not None and args.max_steps < 1:
         sys.stderr.write("bench_random_success: --max-steps must be >= 1\n")
         raise SystemExit(2)
+    if args.layout_seed is not None and args.layout_seed < 0:
+        sys.stderr.write("bench_random_success: --layout-seed must be >= 0\n")
+        raise SystemExit(2)
     from gstlo_cli.evaluate import experiment as ex
 
     env_name, options = SETTINGS[args.setting]
-    # the tasks are drawn from the map's symbols alone, so the time limit leaves them as they are
+    # the tasks are drawn from the map's symbols alone, so the time limit and the layout leave
+    # them as they are
     run_options = dict(options)
     if args.max_steps is not None:
         run_options["max_steps"] = args.max_steps
+    if args.layout_seed is not None:
+        run_options["layout_seed"] = args.layout_seed
     panel = ex.Panel(args.setting, env_name, options)
     exp = ex.Experiment(panels=[panel], methods=["gstlo"], tasks=args.tasks, seeds=1, steps=1)
     tasks = ex.panel_tasks(exp, panel)

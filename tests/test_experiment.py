@@ -140,6 +140,26 @@ def test_the_cli_takes_a_config_and_refuses_another_one_in_the_same_folder(tmp_p
     assert missing.exit_code == 2 and "nope.toml" in missing.output
 
 
+def test_the_cli_sets_a_panels_layout_seed_and_refuses_it_with_a_preset(tmp_path):
+    from gstlo_cli.cli.experiment import _build
+
+    exp = _build("room", "gstlo", 1, 1, 400, None, 7, 2, None, 0, None, False, 3)
+    (panel,) = exp.panels
+    assert panel.env_options == {"size": 7, "letters": 2, "layout_seed": 3}
+    assert panel.name == "room-size7-letters2-layout_seed3"
+    (cell,) = ex.plan(exp, tmp_path)
+    assert cell.env_options["layout_seed"] == 3
+    # another map of the same symbols: the same random tasks
+    default = _build("room", "gstlo", 1, 1, 400, None, 7, 2, None, 0, None, False)
+    assert ex.panel_tasks(exp, panel) == ex.panel_tasks(default, default.panels[0])
+    for preset, quick in (("accuracy", False), (None, True)):
+        with pytest.raises(ValueError, match="--layout-seed"):
+            _build("room", "gstlo", 1, 1, 400, None, None, None, None, 0, preset, quick, 3)
+    bad = ["experiment", "--env", "room", "--size", "7", "--letters", "2", "--layout-seed", "-1"]
+    result = CliRunner().invoke(app, [*bad, "--out", str(tmp_path / "g"), "--json"])
+    assert result.exit_code == 2 and "layout_seed" in result.output, result.output
+
+
 def test_paired_comparison_of_hand_made_summaries(tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     values = {0: (1.0, 0.5), 1: (0.75, 0.75), 2: (0.5, 0.25), 3: (1.0, 0.5)}

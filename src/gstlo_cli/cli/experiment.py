@@ -47,6 +47,10 @@ def experiment_command(
     ] = None,
     size: Annotated[int | None, typer.Option(help="Map size (without a preset).")] = None,
     letters: Annotated[int | None, typer.Option(help="Letters on the map (no preset).")] = None,
+    layout_seed: Annotated[
+        int | None,
+        typer.Option(help="Seed of the map layout (no preset; default: the environment's, 0)."),
+    ] = None,
     envs: Annotated[int | None, typer.Option(help="Parallel episodes per run.")] = None,
     task_seed: Annotated[int, typer.Option(help="Seed of the random tasks.")] = 0,
     workers: Annotated[
@@ -106,6 +110,7 @@ def experiment_command(
             task_seed,
             preset,
             quick,
+            layout_seed,
         )
         if config is not None:
             exp.overrides = ex.config_overrides(exp.methods, config, exp.overrides)
@@ -163,7 +168,19 @@ def experiment_command(
 
 
 def _build(
-    env, methods, tasks, seeds, steps, subgoals, size, letters, envs, task_seed, preset, quick
+    env,
+    methods,
+    tasks,
+    seeds,
+    steps,
+    subgoals,
+    size,
+    letters,
+    envs,
+    task_seed,
+    preset,
+    quick,
+    layout_seed=None,
 ):
     from gstlo_cli.evaluate import experiment as ex
     from gstlo_cli.evaluate.methods import check_method
@@ -180,6 +197,11 @@ def _build(
         raise ValueError("--methods names no method")
     for m in method_list:
         check_method(m)
+    if layout_seed is not None and (quick or preset is not None):
+        raise ValueError(
+            "--layout-seed sets the map of a panel given by --env; a preset or "
+            "--quick keeps its own maps"
+        )
     if quick:
         names = [env] if env else sorted({p.env for p in base.get("panels", [])}) or ["letter"]
         if any(n not in ex.QUICK["panels"] for n in names):
@@ -191,7 +213,8 @@ def _build(
             raise ValueError(f"preset {preset} has no panel on {env}")
     else:
         name = env or "letter"
-        options = {k: v for k, v in (("size", size), ("letters", letters)) if v is not None}
+        given = (("size", size), ("letters", letters), ("layout_seed", layout_seed))
+        options = {k: v for k, v in given if v is not None}
         label = name + "".join(f"-{k}{v}" for k, v in options.items())
         panels = [ex.Panel(label, name, options)]
     for p in panels:
