@@ -14,7 +14,8 @@ The full settings are cluster-sized (30 runs of 1-2 M steps): pass `--ray ADDRES
 same tasks and seeds as the full one) and says so in the JSON; a later call with more tasks or
 seeds and the same `--out` runs only the cells it adds. The protocol's maps are those of layout
 seed 0; `--layout-seed N` runs the same tasks and seeds on another map of the environment
-(the JSON's `protocol` then says "another map", and `layout_seed` which).
+(the JSON's `protocol` then says "another map", and `layout_seed` which; `--layout-seed 0` is
+the protocol's own map and reuses its cells).
 
 Two learner settings side by side: `--config A.toml` sets the learner's hyperparameters (the
 keys to change, as `gstlo ground --config` takes them), and `--against B.toml` (or `default`)
@@ -79,7 +80,9 @@ def main() -> None:
     for flag, value in (("--tasks", args.tasks), ("--seeds", args.seeds)):
         if value is not None:
             extra[extra.index(flag) + 1] = str(value)
-    if args.layout_seed is not None:
+    # layout seed 0 is the protocol's own map: its cells are the protocol's (the same folder)
+    other_map = bool(args.layout_seed)
+    if other_map:
         extra += ["--layout-seed", str(args.layout_seed)]
     budget = args.steps or budget
     out = args.out or Path("results") / f"bench-grounding-{args.setting}"
@@ -127,9 +130,9 @@ def main() -> None:
         "benchmark": "grounding",
         "setting": args.setting,
         "protocol": "another map"
-        if args.layout_seed is not None
+        if other_map
         else ("full" if extra == full else "part of the grid"),
-        "layout_seed": args.layout_seed if args.layout_seed is not None else 0,
+        "layout_seed": args.layout_seed or 0,
         "wall_seconds": wall,
         "target_accuracy": target,
     }
