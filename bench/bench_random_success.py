@@ -105,12 +105,7 @@ def main() -> None:
     if args.tasks < 1 or args.episodes < 1:
         sys.stderr.write("bench_random_success: --tasks and --episodes must be >= 1\n")
         raise SystemExit(2)
-    if args.max_steps is not None and args.max_steps < 1:
-        sys.stderr.write("bench_random_success: --max-steps must be >= 1\n")
-        raise SystemExit(2)
-    if args.layout_seed is not None and args.layout_seed < 0:
-        sys.stderr.write("bench_random_success: --layout-seed must be >= 0\n")
-        raise SystemExit(2)
+    from gstlo_cli.envs.errors import EnvOptionError
     from gstlo_cli.evaluate import experiment as ex
 
     env_name, options = SETTINGS[args.setting]
@@ -124,7 +119,11 @@ def main() -> None:
     panel = ex.Panel(args.setting, env_name, options)
     exp = ex.Experiment(panels=[panel], methods=["gstlo"], tasks=args.tasks, seeds=1, steps=1)
     tasks = ex.panel_tasks(exp, panel)
-    rows = [random_success(env_name, run_options, t, args.episodes, args.seed) for t in tasks]
+    try:  # the environment checks its options (the time limit, the layout) when first made
+        rows = [random_success(env_name, run_options, t, args.episodes, args.seed) for t in tasks]
+    except EnvOptionError as exc:
+        sys.stderr.write(f"bench_random_success: {exc}\n")
+        raise SystemExit(2) from None
     report = {
         "benchmark": "random_success",
         "setting": args.setting,
