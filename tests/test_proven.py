@@ -178,7 +178,8 @@ FAST = (
 )
 # Metrics that end states change (the rest is the learner's and must not change).
 JUDGED = {"accuracy", "naming_accuracy", "proven_states", "labelings_fitting", "named"} | {
-    "wall_seconds"
+    "wall_seconds",
+    "agreement_states",
 }
 
 
@@ -187,7 +188,9 @@ def test_a_real_run_s_proven_states_are_letters_and_change_no_learning(tmp_path,
     summaries, metrics = {}, {}
     for flag in ("true", "false"):
         config = tmp_path / f"{flag}.toml"
-        config.write_text(f"end_states = {flag}\nnecessary_states = {flag}\n" + FAST)
+        config.write_text(
+            f"end_states = {flag}\nnecessary_states = {flag}\nagreement_states = {flag}\n" + FAST
+        )
         out = tmp_path / flag
         result = runner.invoke(
             app,

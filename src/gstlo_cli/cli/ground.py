@@ -277,6 +277,7 @@ def _json_summary(summary: dict[str, Any]) -> dict[str, Any]:
         "matching_erased",
         "important_states",
         "proven_states",
+        "agreement_states",
         "important_state_table",
         "tasks",
         "env",
@@ -351,7 +352,13 @@ def _print_result(session, summary: dict[str, Any]) -> None:
     console.print(
         f"accuracy {summary['accuracy']:.2f}"
         + (
-            f" (rebuilt FSMs {summary['accuracy_rebuilt']:.2f}, with {ends} proven states)"
+            f" (rebuilt FSMs {summary['accuracy_rebuilt']:.2f}, with {ends} proven states"
+            + (
+                f", {summary['agreement_states']} of them by agreement"
+                if summary.get("agreement_states")
+                else ""
+            )
+            + ")"
             if ends
             else ""
         )

@@ -130,6 +130,7 @@ class Session:
         # candidates it holds pending (their provenance must stay judgeable after a resume).
         pending = [s.episode_id for task in getattr(g, "_pending", []) for s in task]
         pending += [p.episode_id for p in getattr(g, "kept", [])]  # kept proven states
+        pending += [p.episode_id for p in getattr(g, "agreed", [])]  # agreement states
         self.recorder.keep_only([*(tr.episode_id for tr in (*g.positive, *g.negative)), *pending])
         state = {
             "format": RUN_FORMAT,
@@ -267,6 +268,8 @@ class Session:
             matching = match(rebuilt, g.task_fsms)
             self._matching_cache = (key, matching)
         truth = {i: self.recorder.truth_of_important(i) for i in range(len(g.S_I))}
+        if full:
+            g.refresh_agreement()  # the search of this step (``learn.agreement``)
         ends = self.proven_states()
         n = len(g.S_I)
         truth |= {n + j: self._truth_of_proven(e) for j, e in enumerate(ends)}
@@ -301,6 +304,7 @@ class Session:
             "success_rate": g.success_rate,
             "important_states": len(g.S_I),
             "proven_states": len(ends),
+            "agreement_states": sum(1 for e in ends if e.kind == "agreement"),
             "labelings_fitting": len(matching.labelings),
             "matching_exact": matching.exact,
             "matching_approximate": matching.approximate,
@@ -509,6 +513,7 @@ _METRIC_KEYS = (
     "success_rate",
     "important_states",
     "proven_states",
+    "agreement_states",
     "labelings_fitting",
     "named",
     "symbols",

@@ -289,6 +289,32 @@ class LearnerConfig(ConfigFile):
     stored at each evaluation. A cadence of the learner's own (not the metrics'), so that a
     run's result does not depend on how often it is evaluated, and a resumed run keeps what
     the uninterrupted one keeps."""
+    agreement_states: bool = True
+    """Count as important states too the groups of stored observations that the agreement
+    search singles out for each symbol (``learn.agreement``; not in the paper): the one-to-one
+    map of symbols to groups that explains the most stored success bits (the task monitor over
+    each stored trajectory must complete exactly at a success's last step and never in a
+    failure), where no other group could take a symbol's place with the rest held fixed.
+    Like the proven states, they change nothing the learner does, count in ``accuracy`` (not
+    in ``accuracy_rebuilt``), are named by agreement (``ground.matching.extend``) and join the
+    labeling function without an FF head."""
+    agreement_every: int = 500_000
+    """Environment steps between agreement searches (a cadence of the learner's own, saved in
+    checkpoints); a run also searches when it is evaluated at its end. 0: only at the end."""
+    agreement_candidates: int = 300
+    """The search groups the this-many distinct stored images that the most stored successes
+    visit (``learn.agreement``)."""
+    agreement_trajectories: int = 300
+    """The search reads the latest this-many stored successes and as many failures of each
+    task."""
+    agreement_restarts: int = 8
+    """Starts of the search's coordinate ascent (it stops at the first map that explains every
+    trajectory read)."""
+    agreement_min: float = 1.0
+    """A map that explains less than this fraction of the trajectories read claims nothing.
+    In a deterministic environment the true map explains every one (when each symbol's views
+    form one group); on the 18 Room checkpoints measured, every map found below 1 (0.96 to
+    0.99) claimed some state that is no letter of its symbols, and no map at 1 did."""
     reopen_incomplete: bool = True
     """Once every task's tree is closed, put back into the frontier (once) each node with fewer
     children than the task language's shape allows at its depth (``RebuiltFSM.incomplete_nodes``:
@@ -381,6 +407,11 @@ class LearnerConfig(ConfigFile):
             raise ConfigError("buffer_capacity_mib", "must be > 0 or none")
         if self.keep_proven_every < 0:
             raise ConfigError("keep_proven_every", "must be >= 0 (0 turns it off)")
+        if self.agreement_every < 0:
+            raise ConfigError("agreement_every", "must be >= 0 (0: only at a run's end)")
+        _positive(self, "", ["agreement_candidates", "agreement_trajectories"])
+        _positive(self, "", ["agreement_restarts"])
+        _unit_interval(self, "", ["agreement_min"])
         if self.node_turn_steps < 0:
             raise ConfigError("node_turn_steps", "must be >= 0 (0 turns it off)")
         if self.restart_unmatched < 0:

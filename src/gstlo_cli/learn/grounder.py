@@ -299,7 +299,13 @@ class Grounder:
         self.kept: list[Any] = []
         """Proven states kept as the run goes (``config.keep_proven_every``)."""
         self._next_keep = int(cfg.keep_proven_every)
+        self.agreed: list[Any] = []
+        """Agreement states of the last search (``learn.agreement``, ``config.agreement_*``)."""
+        self._agreed_at = -1
+        """``env_steps`` of the last agreement search (-1: none yet)."""
+        self._next_agree = int(cfg.agreement_every)
         self._rules: tuple[list[Any], list[Any], list[dict[str, Any]]] | None = None
+        self._orbits: dict[str, frozenset[str]] | None = None
         self._recent = [deque(maxlen=100) for _ in tasks]
         self._node_stats = [{"arrivals": 0, "leaf_hits": 0, "positives": 0} for _ in tasks]
         # node -> its _node_stats, for frontier nodes put back unclosed (node_turn_steps)
@@ -360,7 +366,66 @@ class Grounder:
     def proven_states(self) -> list[Any]:
         """``learn.proven``: the proven states of the successes stored now (``_proven_now``),
         then those kept from earlier (``config.keep_proven_every``) that are none of them nor
-        in ``S_I``, with their embeddings of now. They change nothing the learner does."""
+        in ``S_I``, then the agreement states of the last search (``learn.agreement``) that
+        are none of those, all with their embeddings of now. They change nothing the learner
+        does."""
+        out = self._proven_and_kept()
+        agreed = self.agreed if self.config.agreement_states else []
+        if not agreed:
+            return out
+        from gstlo_cli.learn.proven import is_known
+
+        sim = self.config.similarity
+        z = self.representation.embed(np.stack([p.obs for p in agreed]))
+        for p, e in zip(agreed, z, strict=True):
+            if is_known(e, np.concatenate([self._si_emb, *(q.embedding[None] for q in out)]), sim):
+                continue
+            out.append(dataclasses.replace(p, embedding=e))
+        return out
+
+    def refresh_agreement(self) -> None:
+        """Search again (``learn.agreement``) unless the last search was at this step (a run
+        evaluated at its end; ``config.agreement_states``)."""
+        if self.config.agreement_states and self._agreed_at != self.env_steps:
+            self._agree()
+
+    def _agree(self) -> None:
+        """The agreement search over the stored trajectories now; its own generator, seeded by
+        the run's seed and the step, so the learner's draws are untouched and a resumed run
+        finds what the uninterrupted one finds."""
+        from gstlo_cli.ground.matching import symbol_orbits
+        from gstlo_cli.learn.agreement import agreement_states
+
+        cfg = self.config
+        if self._orbits is None:
+            self._orbits = symbol_orbits(self.task_fsms)
+        known = self._proven_and_kept()
+        known_z = np.concatenate([self._si_emb, *(p.embedding[None] for p in known)])
+        result = agreement_states(
+            [*self.positive, *self.negative],
+            self.task_fsms,
+            self.representation.embed,
+            cfg.similarity,
+            np.random.default_rng([self.seed, self.env_steps]),
+            known=known_z,
+            orbits=self._orbits,
+            candidates=cfg.agreement_candidates,
+            per_task=cfg.agreement_trajectories,
+            restarts=cfg.agreement_restarts,
+            min_agreement=cfg.agreement_min,
+        )
+        self.agreed = [dataclasses.replace(p, obs=p.obs.copy()) for p in result.states]
+        self._agreed_at = self.env_steps
+        self._event(
+            0,
+            "agreement",
+            score=round(result.agreement, 6),
+            claimed=sorted(result.claimed),
+            states=len(self.agreed),
+        )
+
+    def _proven_and_kept(self) -> list[Any]:
+        """The proven states of now and the kept ones (``proven_states`` less agreement)."""
         out = self._proven_now()
         cfg = self.config
         # only those of the rules on now (a run's config may be changed before a resume)
@@ -530,6 +595,14 @@ class Grounder:
                     every = self.config.keep_proven_every
                     self._next_keep = (self.env_steps // every + 1) * every
                     self._keep_proven()
+                if (
+                    self.config.agreement_states
+                    and self.config.agreement_every
+                    and self.env_steps >= self._next_agree
+                ):
+                    every = self.config.agreement_every
+                    self._next_agree = (self.env_steps // every + 1) * every
+                    self._agree()
                 if on_metrics is not None and self._since_metrics >= self.config.metrics_every:
                     self._since_metrics = 0
                     self._wall += time.perf_counter() - start
@@ -1246,6 +1319,19 @@ class Grounder:
                 for p in self.kept
             ],
             "next_keep": self._next_keep,
+            "agreed": [
+                {
+                    "kind": p.kind,
+                    "episode_id": p.episode_id,
+                    "t": p.t,
+                    "tasks": list(p.tasks),
+                    "successes": p.successes,
+                    "may_be": sorted(p.may_be),
+                }
+                for p in self.agreed
+            ],
+            "agreed_at": self._agreed_at,
+            "next_agree": self._next_agree,
             "restarts": self.restarts,
             "wall_seconds": self._wall,
             "log": list(self.log),
@@ -1257,6 +1343,9 @@ class Grounder:
             else torch.zeros((0, *self.obs_shape), dtype=torch.uint8),
             "kept_obs": torch.from_numpy(np.stack([p.obs for p in self.kept]))
             if self.kept
+            else torch.zeros((0, *self.obs_shape), dtype=torch.uint8),
+            "agreed_obs": torch.from_numpy(np.stack([p.obs for p in self.agreed]))
+            if self.agreed
             else torch.zeros((0, *self.obs_shape), dtype=torch.uint8),
             "pending_obs": [
                 torch.from_numpy(np.stack([c.obs for c in p]))
@@ -1336,6 +1425,26 @@ class Grounder:
         every = self.config.keep_proven_every
         self._next_keep = int(
             meta.get("next_keep", (self.env_steps // every + 1) * every if every else 0)
+        )
+        # checkpoints written before 2026-12-22 hold no agreement search
+        agreed_obs = state["agreed_obs"].numpy() if "agreed_obs" in state else None
+        self.agreed = [
+            ProvenState(
+                kind=d["kind"],
+                obs=agreed_obs[i].copy(),
+                embedding=np.zeros(self.representation.dim, dtype=np.float32),
+                episode_id=int(d["episode_id"]),
+                t=int(d["t"]),
+                tasks=tuple(d["tasks"]),
+                successes=int(d["successes"]),
+                may_be=frozenset(d["may_be"]),
+            )
+            for i, d in enumerate(meta.get("agreed", []))
+        ]
+        self._agreed_at = int(meta.get("agreed_at", -1))
+        every = self.config.agreement_every
+        self._next_agree = int(
+            meta.get("next_agree", (self.env_steps // every + 1) * every if every else 0)
         )
         self.restarts = int(meta.get("restarts", 0))
         self._wall = float(meta["wall_seconds"])

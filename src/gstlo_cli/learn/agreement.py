@@ -1,0 +1,476 @@
+"""Agreement states: the states that the stored success bits single out for each symbol.
+
+Not in the paper. DESIGN.md section 6 asks that every labeling be checked against the stored
+trajectories (the task monitor, run over the labels a labeling gives each stored state, must
+give each trajectory's success bit) and that the agreement rank candidates. Here it searches:
+among groups of stored observations, find the one-to-one map symbol -> group that explains the
+most stored trajectories, and claim, for each symbol, the group that no other group (and no
+group at all) could replace with the rest of the map held fixed. It needs nothing but the
+stored observations, the success bits and the task formulas, like ``learn.proven``, and like
+it changes nothing the learner does.
+
+Why (docs/benchmarks.md, "Agreement states"): in Room the contrast of eq. 5 separates the
+successes of the long tasks from their failures by the cells every success crosses (the way
+through a lock) rather than by the letters, so ``S_I`` holds route cells. Measured offline on
+the 18 final checkpoints of the "Other maps" runs, the true letters' groups explain every
+stored trajectory there, and each letter's group is the only group that does with the other
+letters held fixed, while a route cell in a letter's place leaves some success completing too
+early, too late or not at all.
+
+The method:
+
+- **Data.** Per task, its latest ``per_task`` stored successes and latest ``per_task`` stored
+  failures (``B_P``, ``B_N``).
+- **Candidates.** The distinct images (exact duplicates once) in order of how many of those
+  successes visit them, the first ``candidates`` of them, grouped as ``learn.proven`` groups
+  (most visited first, an image joins the first group whose head's ``f_theta`` is at least
+  ``similarity`` to its own). Every stored observation is then the group whose head is most
+  similar to it when at least ``similarity``, else no group: the labeling function's rule.
+- **Score.** For a map of symbols to groups, each task's monitor runs over each trajectory's
+  labels (a step's group's symbol, if mapped); a success is explained when the task completes
+  exactly at its last step, a failure when it never completes (``ground.matching``'s
+  ``trajectory_agreement``). The score is the mean over tasks of the fraction explained.
+- **Search.** Coordinate ascent: each symbol in turn takes the group (or none) that scores
+  best with the others fixed, until a sweep changes nothing. A map whose symbols are mostly
+  wrong explains no success, whatever one symbol does, so each start first climbs a graded
+  score in which an unexplained success earns half the fraction of its task FSM's depth that
+  it reached; then climbs the score itself. Starts are random one-to-one maps from a generator
+  seeded by the caller, ``restarts`` of them, stopping early at a score of 1 (all explained).
+- **Claims.** For each symbol of the best map found whose group is the only best choice for it
+  (every other group, and none, scores lower with the rest fixed), the group's head is an
+  agreement state. Renamings that keep every task's language (``ground.matching
+  .symbol_orbits``: ``a`` and ``d`` of ``a&d``) keep the score too, so the state ``may_be``
+  every symbol of its symbol's orbit, and ``ground.matching.extend`` names it by agreement as
+  it names proven states. A map that explains less than ``min_agreement`` of the trajectories
+  claims nothing (by default all of them: in a deterministic environment the true map explains
+  every stored trajectory, and the maps found below that on the Room checkpoints each claimed
+  some state that is no letter of its symbols). Groups at ``similarity`` of a known state
+  (``S_I``, proven states) are not claimed again.
+
+Decisions: one group per symbol (a symbol seen in several views that ``f_theta`` keeps apart
+is claimed by the view that explains most); the search is local, so it may miss the best map
+(restarts); it runs on a cadence of the learner's own (``LearnerConfig.agreement_every``) and
+at the end of a run, and its result is saved in checkpoints.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import networkx as nx
+import numpy as np
+
+from gstlo_cli.learn.buffers import Trajectory
+from gstlo_cli.learn.proven import ProvenState, _group, is_known
+from gstlo_cli.learn.representation import unique_rows
+from gstlo_cli.tl.fsm import symbols_of
+
+DEFAULT_CANDIDATES = 300
+DEFAULT_PER_TASK = 300
+DEFAULT_RESTARTS = 8
+DEFAULT_MIN_AGREEMENT = 1.0
+_CHUNK = 24
+"""Maps scored in one batched monitor run (memory: chunk x trajectories x events)."""
+
+
+@dataclass
+class _TaskRuns:
+    """One task's trajectories as sequences of group changes, for many maps at once."""
+
+    fsm: nx.DiGraph
+    columns: np.ndarray
+    """int [S]: for each symbol of the search, its column in this task's monitor, or -1."""
+    first: np.ndarray
+    """int [N]: the group of each trajectory's first observation (G: none)."""
+    ev_row: np.ndarray
+    """int [V]: the trajectory of each event (a group entered after the first step,
+    ``_compress``), in order of trajectory and time."""
+    ev_time: np.ndarray
+    """int [V]: the step index of each event."""
+    by_group: list[np.ndarray]
+    """For each group, the indices of its events."""
+    last: np.ndarray
+    """int [N]: the index of each trajectory's last step."""
+    final: np.ndarray
+    """int [N]: the group of each trajectory's last observation (G: none)."""
+    success: np.ndarray
+    node_col: np.ndarray
+    """int [nodes]: the symbol (index into the search's symbols) of each FSM node, -1 for
+    ``v0`` and ``vT``."""
+    edges: np.ndarray
+    """float32 [nodes, nodes]: the FSM's edges."""
+    start: int
+    end: int
+    depth: np.ndarray
+    """float [nodes]: the longest path from ``v0`` to each node."""
+    max_depth: float
+
+
+def _compress(groups: np.ndarray, none: int) -> tuple[np.ndarray, np.ndarray]:
+    """The steps after the first where a trajectory enters a group other than the last one it
+    was in: (groups, step indices). A step in no group gives no labels and the monitor does
+    nothing there, and a step with the labels of the last labelled step changes nothing
+    (``tl.monitor``), so these events give the monitor's result under any map."""
+    keep = int(groups[0]) if len(groups) and int(groups[0]) != none else None
+    out_g: list[int] = []
+    out_t: list[int] = []
+    for t in range(1, len(groups)):
+        x = int(groups[t])
+        if x in (none, keep):
+            continue
+        keep = x
+        out_g.append(x)
+        out_t.append(t)
+    return np.array(out_g, dtype=np.int64), np.array(out_t, dtype=np.int64)
+
+
+class AgreementSearch:
+    """The search of the module docstring over fixed groups; ``score`` is its objective."""
+
+    def __init__(
+        self,
+        group_of_step: Sequence[Sequence[np.ndarray]],
+        successes: Sequence[Sequence[bool]],
+        task_fsms: Sequence[nx.DiGraph],
+        n_groups: int,
+    ) -> None:
+        from gstlo_cli.tl.fsm import accepting_node, initial_node
+
+        self.symbols = tuple(sorted(set().union(*(symbols_of(f) for f in task_fsms))))
+        self.n_groups = int(n_groups)
+        self.tasks: list[_TaskRuns] = []
+        for fsm, trajs, wins in zip(task_fsms, group_of_step, successes, strict=True):
+            if not len(trajs):
+                continue
+            comp = [_compress(np.asarray(g), self.n_groups) for g in trajs]
+            nodes = list(fsm.nodes)
+            index = {node: i for i, node in enumerate(nodes)}
+            edges = np.zeros((len(nodes), len(nodes)), dtype=np.float32)
+            for u, w in fsm.edges:
+                edges[index[u], index[w]] = 1.0
+            column = {x: i for i, x in enumerate(self.symbols)}
+            longest = {node: 0 for node in nodes}
+            for node in nx.topological_sort(fsm):
+                for w in fsm.successors(node):
+                    longest[w] = max(longest[w], longest[node] + 1)
+            own = set(symbols_of(fsm))
+            ev_row = np.concatenate(
+                [np.full(len(c[0]), i, dtype=np.int64) for i, c in enumerate(comp)] + [[]]
+            ).astype(np.int64)
+            ev_group = np.concatenate([c[0] for c in comp] + [[]]).astype(np.int64)
+            ev_time = np.concatenate([c[1] for c in comp] + [[]]).astype(np.int64)
+            by = np.argsort(ev_group, kind="stable")
+            bounds = np.searchsorted(ev_group[by], np.arange(self.n_groups + 1))
+            self.tasks.append(
+                _TaskRuns(
+                    fsm=fsm,
+                    columns=np.array(
+                        [i if s in own else -1 for i, s in enumerate(self.symbols)], dtype=np.int64
+                    ),
+                    first=np.array([int(np.asarray(g)[0]) for g in trajs], dtype=np.int64),
+                    ev_row=ev_row,
+                    ev_time=ev_time,
+                    by_group=[by[bounds[g] : bounds[g + 1]] for g in range(self.n_groups)],
+                    last=np.array([len(g) - 1 for g in trajs], dtype=np.int64),
+                    final=np.array([int(np.asarray(g)[-1]) for g in trajs], dtype=np.int64),
+                    success=np.array(wins, dtype=bool),
+                    node_col=np.array(
+                        [column.get(fsm.nodes[node].get("symbol"), -1) for node in nodes],
+                        dtype=np.int64,
+                    ),
+                    edges=edges,
+                    start=index[initial_node(fsm)],
+                    end=index[accepting_node(fsm)],
+                    depth=np.array([longest[node] for node in nodes], dtype=np.float64),
+                    max_depth=float(max(longest[accepting_node(fsm)] - 1, 1)),
+                )
+            )
+
+    def score(self, assign: Sequence[int], graded: bool = False) -> float:
+        """Mean over tasks of the fraction of trajectories the map explains; ``assign[k]`` is
+        the group of symbol ``k`` or -1. ``graded``: an unexplained success earns half the
+        fraction of the FSM's depth it reached (module docstring)."""
+        return float(self.scores([list(assign)], graded)[0])
+
+    def scores(self, assigns: Sequence[Sequence[int]], graded: bool = False) -> np.ndarray:
+        """``score`` of many maps at once (one batched monitor run per task and chunk)."""
+        out = np.zeros(len(assigns), dtype=np.float64)
+        if not self.tasks:
+            return out + 1.0
+        for lo in range(0, len(assigns), _CHUNK):
+            out[lo : lo + _CHUNK] = self._scores(assigns[lo : lo + _CHUNK], graded)
+        return out
+
+    def _scores(self, assigns: Sequence[Sequence[int]], graded: bool) -> np.ndarray:
+        a = len(assigns)
+        col = np.full((a, self.n_groups + 1), -1, dtype=np.int64)
+        for i, assign in enumerate(assigns):
+            for k, group in enumerate(assign):
+                if group >= 0:
+                    col[i, group] = k
+        total = np.zeros(a, dtype=np.float64)
+        for runs in self.tasks:
+            n = len(runs.success)
+            first = col[np.arange(a)[:, None], runs.first[None]].reshape(-1)
+            first = np.where(first >= 0, runs.columns[np.maximum(first, 0)], -1)
+            # The events of the mapped groups only (each group's events are indexed once),
+            # in order of (map, trajectory, time); then those that repeat the last labelled
+            # state (the first one included) are dropped: they change nothing (``_compress``;
+            # one group per symbol, so equal labels are the same group).
+            idx, key, sym = [], [], []
+            for i, assign in enumerate(assigns):
+                for k, group in enumerate(assign):
+                    if group >= 0 and runs.columns[k] >= 0:
+                        here = runs.by_group[group]
+                        idx.append(here)
+                        key.append(i * n + runs.ev_row[here])
+                        sym.append(np.full(len(here), k, dtype=np.int64))
+            if idx:
+                idx, key, sym = np.concatenate(idx), np.concatenate(key), np.concatenate(sym)
+            else:
+                idx = key = sym = np.zeros(0, dtype=np.int64)
+            t = runs.ev_time[idx]
+            # each group's events are in order already, so a stable sort merges the runs
+            order = np.argsort(key * (int(runs.last.max(initial=0)) + 1) + t, kind="stable")
+            key, sym, t = key[order], sym[order], t[order]
+            same_row = np.concatenate([[False], key[1:] == key[:-1]])
+            before = np.where(same_row, np.concatenate([[-1], sym[:-1]]), first[key])
+            keep = sym != before
+            key, sym, t = key[keep], sym[keep], t[keep]
+            count = np.bincount(key, minlength=a * n)
+            width = max(int(count.max(initial=0)), 1)
+            starts = np.concatenate([[0], np.cumsum(count)[:-1]])
+            pos = np.arange(len(key)) - starts[key]
+            packed = np.full((a * n, width), -1, dtype=np.int64)
+            when = np.zeros((a * n, width), dtype=np.int64)
+            packed[key, pos] = sym
+            when[key, pos] = t
+            # The monitor of ``tl.monitor`` (one bit per node: "its subgoal has started"),
+            # stepped on the rows that still have events: rows sorted by their number of
+            # events, so those at step j are a prefix, and the work is the events' number.
+            order = np.argsort(-count, kind="stable")
+            packed, when, first = packed[order], when[order], first[order]
+            active = len(order) - np.searchsorted(count[order][::-1], np.arange(width), "right")
+            has0 = (runs.node_col[None, :] == first[:, None]) & (first[:, None] >= 0)
+            armed = runs.edges[runs.start][None, :].astype(bool) & ~has0
+            at = np.full(len(order), -1, dtype=np.int64)
+            deep = np.zeros(len(order))
+            for j in range(width):
+                k = int(active[j])
+                if k == 0:
+                    break
+                has = runs.node_col[None, :] == packed[:k, j, None]
+                reached = has & armed[:k]
+                if graded:
+                    deep[:k] = np.maximum(deep[:k], (reached * runs.depth[None, :]).max(axis=1))
+                pred = (reached.astype(np.float32) @ runs.edges) > 0
+                armed[:k] |= pred & ~has
+                done = pred[:, runs.end] & (at[:k] < 0)
+                at[:k][done] = when[:k, j][done]
+            at[order] = at.copy()
+            deep[order] = deep.copy()
+            success = np.tile(runs.success, a)
+            last = np.tile(runs.last, a)
+            value = np.where(success, at == last, at < 0).astype(np.float64)
+            if graded:
+                value += np.where(success & (at < 0), 0.5 * deep / runs.max_depth, 0.0)
+            total += value.reshape(a, n).mean(axis=1)
+        return total / len(self.tasks)
+
+    def _trials(self, assign: Sequence[int], k: int) -> tuple[list[int], list[list[int]]]:
+        """Every group (and -1, none) symbol ``k`` may take with the rest of ``assign``
+        fixed (one-to-one), and the maps that gives."""
+        taken = (set(assign[:k]) | set(assign[k + 1 :])) - {-1}
+        groups = [g for g in range(-1, self.n_groups) if g not in taken]
+        trials = []
+        for group in groups:
+            trial = list(assign)
+            trial[k] = group
+            trials.append(trial)
+        return groups, trials
+
+    def _sweep_all(self, assign: list[int], graded: bool) -> tuple[list[int], float]:
+        best = self.score(assign, graded)
+        for _ in range(4 * len(self.symbols) + 4):
+            changed = False
+            for k in range(len(self.symbols)):
+                groups, trials = self._trials(assign, k)
+                values = self.scores(trials, graded)
+                i = int(np.argmax(values))
+                if values[i] > best + 1e-12:
+                    assign, best, changed = trials[i], float(values[i]), True
+            if not changed:
+                break
+        return assign, best
+
+    def best_choices(self, assign: Sequence[int], value: float) -> list[list[int]]:
+        """For each symbol, every group (-1: none) that scores ``value`` in its place with
+        the rest of ``assign`` fixed."""
+        out = []
+        for k in range(len(self.symbols)):
+            groups, trials = self._trials(assign, k)
+            values = self.scores(trials)
+            out.append([g for g, v in zip(groups, values, strict=True) if v > value - 1e-12])
+        return out
+
+    def _start(self, rng: np.random.Generator) -> list[int]:
+        """A random one-to-one map in which the task's last symbols take groups where stored
+        successes end, the most common first (a success ends where its task completed, at a
+        state of a last symbol: ``learn.proven``'s end states), the other symbols random
+        groups."""
+        from gstlo_cli.ground.matching import last_symbols
+
+        k = len(self.symbols)
+        assign = [-1] * k
+        ends: dict[int, int] = {}
+        lasts: set[str] = set()
+        for runs in self.tasks:
+            lasts |= set(last_symbols(runs.fsm))
+            final = np.where(runs.success, runs.final, self.n_groups)
+            for group, count in zip(*np.unique(final, return_counts=True), strict=True):
+                if group < self.n_groups:
+                    ends[int(group)] = ends.get(int(group), 0) + int(count)
+        ranked = sorted(ends, key=lambda x: (-ends[x], x))
+        order = [i for i, s in enumerate(self.symbols) if s in lasts]
+        order = [order[i] for i in rng.permutation(len(order))]
+        for i, group in zip(order, ranked, strict=False):
+            assign[i] = group
+        free = [g for g in rng.permutation(self.n_groups).tolist() if g not in assign]
+        for i in range(k):
+            if assign[i] < 0 and free:
+                assign[i] = int(free.pop())
+        return assign
+
+    def run(self, rng: np.random.Generator, restarts: int) -> tuple[list[int], float]:
+        """The best map of ``restarts`` starts (module docstring) and its score."""
+        best_assign: list[int] = [-1] * len(self.symbols)
+        best = self.score(best_assign)
+        for _ in range(max(1, int(restarts))):
+            if best >= 1.0 - 1e-12:
+                break
+            start = self._start(rng)
+            assign, _ = self._sweep_all(start, graded=True)
+            assign, value = self._sweep_all(assign, graded=False)
+            if value > best + 1e-12:
+                best_assign, best = assign, value
+        return best_assign, best
+
+
+@dataclass
+class AgreementResult:
+    """What one search found (for events and for people)."""
+
+    states: list[ProvenState]
+    agreement: float
+    """The score of the best map found."""
+    claimed: dict[str, int]
+    """symbol -> index in ``states`` of the state claimed for it."""
+
+
+def agreement_states(
+    trajectories: Sequence[Trajectory],
+    task_fsms: Sequence[nx.DiGraph],
+    embed,
+    similarity: float,
+    rng: np.random.Generator,
+    known: np.ndarray | None = None,
+    orbits: Mapping[str, frozenset[str]] | None = None,
+    candidates: int = DEFAULT_CANDIDATES,
+    per_task: int = DEFAULT_PER_TASK,
+    restarts: int = DEFAULT_RESTARTS,
+    min_agreement: float = DEFAULT_MIN_AGREEMENT,
+) -> AgreementResult:
+    """The agreement states of the stored ``trajectories`` (module docstring).
+
+    ``embed``: observations uint8 [N, H, W, C] -> unit rows float32 [N, d] (``f_theta``);
+    ``known``: float32 [K, d] embeddings of the known important states; ``orbits``: symbol ->
+    the symbols no run can name apart from it (``symbol_orbits``; computed when not given).
+    """
+    chosen: list[Trajectory] = []
+    for k in range(len(task_fsms)):
+        for success in (True, False):
+            mine = sorted(
+                (
+                    tr
+                    for tr in trajectories
+                    if tr.task == k and tr.success == success and len(tr.obs)
+                ),
+                key=lambda tr: tr.episode_id,
+            )
+            chosen += mine[-max(1, int(per_task)) :]
+    wins = [tr for tr in chosen if tr.success]
+    if not wins:
+        return AgreementResult([], 0.0, {})
+    allobs = np.concatenate([tr.obs for tr in chosen])
+    first, inverse = unique_rows(allobs)
+    offsets = np.concatenate([[0], np.cumsum([len(tr.obs) for tr in chosen])])
+    visits = np.zeros(len(first), dtype=np.int64)
+    for j, tr in enumerate(chosen):
+        if tr.success:
+            visits[np.unique(inverse[offsets[j] : offsets[j + 1]])] += 1
+    order = np.argsort(-visits, kind="stable")[: max(1, int(candidates))]
+    order = order[visits[order] > 0]
+    z_unique = np.asarray(embed(allobs[first]), dtype=np.float32)
+    _, heads = _group(z_unique[order], similarity)
+    head_rows = order[np.asarray(heads, dtype=np.int64)]
+    head_z = z_unique[head_rows]
+    n_groups = len(heads)
+    sims = z_unique @ head_z.T
+    nearest = sims.argmax(axis=1)
+    group_of_unique = np.where(
+        sims[np.arange(len(nearest)), nearest] >= similarity, nearest, n_groups
+    )
+    group_of_obs = group_of_unique[inverse]
+
+    per_task_groups: list[list[np.ndarray]] = [[] for _ in task_fsms]
+    per_task_wins: list[list[bool]] = [[] for _ in task_fsms]
+    for j, tr in enumerate(chosen):
+        per_task_groups[tr.task].append(group_of_obs[offsets[j] : offsets[j + 1]])
+        per_task_wins[tr.task].append(bool(tr.success))
+    search = AgreementSearch(per_task_groups, per_task_wins, task_fsms, n_groups)
+    assign, value = search.run(rng, restarts)
+    if value < min_agreement:
+        return AgreementResult([], value, {})
+    if orbits is None:
+        from gstlo_cli.ground.matching import symbol_orbits
+
+        orbits = symbol_orbits(task_fsms)
+    choices = search.best_choices(assign, value)
+    states: list[ProvenState] = []
+    claimed: dict[str, int] = {}
+    for k, symbol in enumerate(search.symbols):
+        group = assign[k]
+        if group < 0 or choices[k] != [group]:
+            continue
+        if is_known(head_z[group], known, similarity):
+            continue
+        row = int(first[head_rows[group]])
+        j = int(np.searchsorted(offsets, row, side="right") - 1)
+        # the latest stored success that holds the head, for the evaluator's look-up
+        holders = [
+            i
+            for i, tr in enumerate(chosen)
+            if tr.success and np.any(inverse[offsets[i] : offsets[i + 1]] == head_rows[group])
+        ]
+        if holders:
+            j = max(holders, key=lambda i: chosen[i].episode_id)
+            row = int(
+                offsets[j]
+                + np.flatnonzero(inverse[offsets[j] : offsets[j + 1]] == head_rows[group])[0]
+            )
+        tr = chosen[j]
+        claimed[symbol] = len(states)
+        states.append(
+            ProvenState(
+                kind="agreement",
+                obs=allobs[row].copy(),
+                embedding=head_z[group].copy(),
+                episode_id=int(tr.episode_id),
+                t=int(row - offsets[j]),
+                tasks=tuple(k2 for k2, f in enumerate(task_fsms) if symbol in symbols_of(f)),
+                successes=int(visits[head_rows[group]]),
+                may_be=frozenset(orbits.get(symbol, {symbol})),
+            )
+        )
+    return AgreementResult(states, value, claimed)

@@ -1,0 +1,176 @@
+"""Agreement states (``learn.agreement``): the search's score against the monitor of
+``ground.matching``, its claims on hand-made walks, and a tiny real run.
+
+The hand-made world is a corridor of 8 cells seen as an image with the agent's cell lit;
+letters stand on some cells, and the success bits come from the real task monitor.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from gstlo_cli.cli.app import app
+from gstlo_cli.ground.matching import trajectory_agreement
+from gstlo_cli.learn.agreement import AgreementSearch, agreement_states
+from gstlo_cli.learn.buffers import Trajectory
+from gstlo_cli.learn.representation import Representation, RepresentationConfig
+from gstlo_cli.tl import compile_fsm
+from gstlo_cli.tl.monitor import Monitor
+
+CELLS = 8
+SHAPE = (1, CELLS, 3)
+REP = Representation(SHAPE, RepresentationConfig(kind="pixels"))
+
+
+def image(cell: int) -> np.ndarray:
+    img = np.full(SHAPE, 20, dtype=np.uint8)
+    img[0, cell] = 220
+    return img
+
+
+def walks(formula: str, letters: dict[int, str], n: int, seed: int, steps: int = 40):
+    """Random walks on the corridor, each ending where the task completes or at ``steps``;
+    the success bit by the task's own monitor over the true labels."""
+    rng = np.random.default_rng(seed)
+    monitor = Monitor(compile_fsm(formula))
+    out, cells_of = [], []
+    for episode in range(n):
+        cell = int(rng.choice([c for c in range(CELLS) if c not in letters]))
+        cells = [cell]
+        monitor.reset([letters[cell]] if cell in letters else [])
+        success = False
+        for _ in range(steps - 1):
+            cell = int(np.clip(cell + rng.choice([-1, 1]), 0, CELLS - 1))
+            cells.append(cell)
+            if monitor.step([letters[cell]] if cell in letters else []):
+                success = True
+                break
+        obs = np.stack([image(c) for c in cells])
+        out.append(
+            Trajectory(
+                obs=obs,
+                actions=np.zeros(len(cells) - 1, dtype=np.int64),
+                success=success,
+                task=0,
+                node="v0",
+                cond_index=0,
+                episode_id=episode,
+            )
+        )
+        cells_of.append(cells)
+    return out, cells_of
+
+
+def cell_of(state) -> int:
+    return int(np.argmax(state.obs[0, :, 0]))
+
+
+@pytest.mark.parametrize("formula", ["a;b", "a&b;c", "(a|b);c", "a;b|c;d"])
+def test_the_search_scores_a_map_as_the_monitor_of_the_matching_does(formula):
+    letters = {1: "a", 6: "b", 3: "c", 5: "d"}
+    fsm = compile_fsm(formula)
+    trajs, cells = walks(formula, letters, 120, seed=1)
+    search = AgreementSearch(
+        [[np.array(c) for c in cells]], [[t.success for t in trajs]], [fsm], CELLS
+    )
+    rng = np.random.default_rng(0)
+    for _ in range(25):
+        assign = [int(x) for x in rng.choice(np.arange(-1, CELLS), size=len(search.symbols))]
+        used = [g for g in assign if g >= 0]
+        if len(used) != len(set(used)):
+            continue
+        labeling = {g: search.symbols[k] for k, g in enumerate(assign) if g >= 0}
+        runs = [([[c] for c in cs], t.success) for cs, t in zip(cells, trajs, strict=True)]
+        assert search.score(assign) == pytest.approx(trajectory_agreement(labeling, fsm, runs))
+    # and the true map explains every walk
+    truth = [next(c for c, s in letters.items() if s == x) for x in search.symbols]
+    assert search.score(truth) == 1.0
+    assert search.scores([truth, truth])[1] == 1.0
+
+
+def test_the_search_claims_the_letters_of_a_sequence_from_the_success_bits():
+    letters = {2: "a", 6: "b"}
+    trajs, _ = walks("a;b", letters, 200, seed=2)
+    assert 10 < sum(t.success for t in trajs) < 190
+    result = agreement_states(trajs, [compile_fsm("a;b")], REP.embed, 0.9, np.random.default_rng(0))
+    assert result.agreement == 1.0
+    claimed = {s: cell_of(result.states[i]) for s, i in result.claimed.items()}
+    assert claimed == {"a": 2, "b": 6}
+    assert all(p.kind == "agreement" and p.tasks == (0,) for p in result.states)
+    assert [sorted(p.may_be) for p in result.states] == [["a"], ["b"]]
+    # each state is an image of a stored success that holds it, for the evaluator's look-up
+    for p in result.states:
+        tr = next(t for t in trajs if t.episode_id == p.episode_id)
+        assert tr.success and np.array_equal(tr.obs[p.t], p.obs)
+
+
+def test_symbols_no_run_can_tell_apart_may_be_either():
+    # a and b at the corridor's two ends: a cell between them, which every walk from one to
+    # the other passes, could not be told from its neighbours, and would not be claimed
+    letters = {0: "a", 7: "b", 4: "c"}
+    trajs, _ = walks("a&b;c", letters, 300, seed=3, steps=60)
+    result = agreement_states(
+        trajs, [compile_fsm("a&b;c")], REP.embed, 0.9, np.random.default_rng(0)
+    )
+    cells = {cell_of(p): sorted(p.may_be) for p in result.states}
+    assert cells == {0: ["a", "b"], 7: ["a", "b"], 4: ["c"]}
+
+
+def test_known_states_are_not_claimed_again_and_noise_claims_nothing():
+    letters = {2: "a", 6: "b"}
+    trajs, _ = walks("a;b", letters, 200, seed=2)
+    fsm = compile_fsm("a;b")
+    known = REP.embed(image(2)[None])
+    result = agreement_states(trajs, [fsm], REP.embed, 0.9, np.random.default_rng(0), known=known)
+    assert [cell_of(p) for p in result.states] == [6]
+    # success bits that no map explains (shuffled) claim nothing
+    rng = np.random.default_rng(5)
+    bits = rng.permutation([t.success for t in trajs])
+    noisy = [
+        Trajectory(t.obs, t.actions, bool(b), t.task, t.node, t.cond_index, t.episode_id)
+        for t, b in zip(trajs, bits, strict=True)
+    ]
+    result = agreement_states(noisy, [fsm], REP.embed, 0.9, np.random.default_rng(0))
+    assert result.agreement < 1.0 and result.states == []
+
+
+runner = CliRunner()
+TINY = ["--size", "5", "--letters", "2", "--envs", "4", "--max-steps", "30"]
+FAST = (
+    'exploration = "random"\nmetrics_every = 500\n'
+    "[representation]\nwarmup_steps = 10\nbatch_size = 32\n"
+    "[importance]\nsteps_per_round = 5\nmax_trajectories = 16\n"
+)
+
+
+def test_a_real_run_s_agreement_states_are_letters_named_by_the_runs(tmp_path, monkeypatch):
+    """A tiny Letter World run with the other extra rules off: the search's states are
+    letters by the evaluator's truth, are reported, and a resumed run reports the same."""
+    monkeypatch.chdir(tmp_path)
+    config = tmp_path / "agree.toml"
+    config.write_text("end_states = false\nnecessary_states = false\n" + FAST)
+    common = ["--task", "a;b", *TINY, "--config", str(config), "--seed", "3", "--json",
+              "--checkpoint-every", "1000"]  # fmt: skip
+    whole = runner.invoke(app, ["ground", *common, "--steps", "2000", "--out", "whole"])
+    assert whole.exit_code in (0, 1), whole.output
+    summary = json.loads(whole.stdout)
+    rows = [r for r in summary["important_state_table"] if r["kind"] == "agreement"]
+    assert rows and summary["agreement_states"] == len(rows)
+    # each is the letter it may be by the evaluator's truth, and is named so
+    assert all(set(r["symbols_true"]) & set(r["may_be"]) for r in rows), rows
+    assert all(r["named_as"] in r["symbols_true"] for r in rows), rows
+    assert summary["accuracy"] >= summary["accuracy_rebuilt"]
+    part = runner.invoke(app, ["ground", *common, "--steps", "1000", "--out", "part"])
+    assert part.exit_code in (0, 1), part.output
+    resumed = runner.invoke(app, ["ground", "--resume", "part", "--steps", "2000", "--json"])
+    again = json.loads(resumed.stdout)
+    for key in ("accuracy", "agreement_states", "important_state_table", "labeling"):
+        assert again[key] == summary[key], key
+    # off, the run has none
+    config.write_text("agreement_states = false\n" + config.read_text())
+    off = runner.invoke(app, ["ground", *common, "--steps", "2000", "--out", "off"])
+    assert json.loads(off.stdout)["agreement_states"] == 0
