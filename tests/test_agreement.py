@@ -98,8 +98,8 @@ def test_the_search_claims_the_letters_of_a_sequence_from_the_success_bits():
     assert 10 < sum(t.success for t in trajs) < 190
     result = agreement_states(trajs, [compile_fsm("a;b")], REP.embed, 0.9, np.random.default_rng(0))
     assert result.agreement == 1.0
-    claimed = {s: cell_of(result.states[i]) for s, i in result.claimed.items()}
-    assert claimed == {"a": 2, "b": 6}
+    claimed = {s: [cell_of(result.states[i]) for i in ix] for s, ix in result.claimed.items()}
+    assert claimed == {"a": [2], "b": [6]}
     assert all(p.kind == "agreement" and p.tasks == (0,) for p in result.states)
     assert [sorted(p.may_be) for p in result.states] == [["a"], ["b"]]
     # each state is an image of a stored success that holds it, for the evaluator's look-up

@@ -36,20 +36,25 @@ The method:
   score in which an unexplained success earns half the fraction of its task FSM's depth that
   it reached; then climbs the score itself. Starts are random one-to-one maps from a generator
   seeded by the caller, ``restarts`` of them, stopping early at a score of 1 (all explained).
-- **Claims.** For each symbol of the best map found whose group is the only best choice for it
+- **Views.** Where ``f_theta`` keeps several views of one state apart (a Room cell seen with
+  and without a key), one group per symbol cannot explain every trajectory; so, after the
+  ascent, a symbol takes one more group while that explains more, up to ``views`` groups.
+- **Claims.** For each group of the best map found that is the only best choice in its place
   (every other group, and none, scores lower with the rest fixed), the group's head is an
-  agreement state. Renamings that keep every task's language (``ground.matching
-  .symbol_orbits``: ``a`` and ``d`` of ``a&d``) keep the score too, so the state ``may_be``
-  every symbol of its symbol's orbit, and ``ground.matching.extend`` names it by agreement as
-  it names proven states. A map that explains less than ``min_agreement`` of the trajectories
-  claims nothing (by default all of them: in a deterministic environment the true map explains
-  every stored trajectory, and the maps found below that on the Room checkpoints each claimed
-  some state that is no letter of its symbols). Groups at ``similarity`` of a known state
-  (``S_I``, proven states) are not claimed again.
+  agreement state. It ``may_be`` its symbol, and every other symbol whose groups it could
+  join instead at the same score (with views, ``c`` of ``a|e;c|d|b`` and ``d`` both explain a
+  success that ends on a view of ``c`` that nothing else sees). Renamings that keep every
+  task's language (``ground.matching.symbol_orbits``: ``a`` and ``d`` of ``a&d``) keep the
+  score too, so it also ``may_be`` every symbol of those symbols' orbits, and
+  ``ground.matching.extend`` names it by agreement as it names proven states. A map that
+  explains less than ``min_agreement`` of the trajectories claims nothing (by default all of
+  them: in a deterministic environment the true map explains every stored trajectory, and the
+  maps found below that on the Room checkpoints each claimed some state that is no letter of
+  its symbols). Groups at ``similarity`` of a known state (``S_I``, proven states) are not
+  claimed again.
 
-Decisions: one group per symbol (a symbol seen in several views that ``f_theta`` keeps apart
-is claimed by the view that explains most); the search is local, so it may miss the best map
-(restarts); it runs on a cadence of the learner's own (``LearnerConfig.agreement_every``) and
+Decisions: at most ``views`` groups per symbol; the search is local, so it may miss the best
+map (restarts); it runs on a cadence of the learner's own (``LearnerConfig.agreement_every``) and
 at the end of a run, and its result is saved in checkpoints.
 """
 
@@ -70,8 +75,28 @@ DEFAULT_CANDIDATES = 300
 DEFAULT_PER_TASK = 300
 DEFAULT_RESTARTS = 8
 DEFAULT_MIN_AGREEMENT = 1.0
+DEFAULT_VIEWS = 3
 _CHUNK = 24
 """Maps scored in one batched monitor run (memory: chunk x trajectories x events)."""
+
+
+Map = list[tuple[int, ...]]
+"""A map of the search: for each symbol (in ``AgreementSearch.symbols`` order), its groups."""
+
+
+def _as_map(assign: Sequence[int | tuple[int, ...]]) -> Map:
+    return [tuple(g) if isinstance(g, tuple) else ((int(g),) if g >= 0 else ()) for g in assign]
+
+
+def _taken(assign: Map, k: int) -> set[int]:
+    """The groups of the symbols other than ``k``."""
+    return {g for i, groups in enumerate(assign) if i != k for g in groups}
+
+
+def _with(assign: Map, k: int, groups: tuple[int, ...]) -> Map:
+    out = list(assign)
+    out[k] = groups
+    return out
 
 
 @dataclass
@@ -187,41 +212,46 @@ class AgreementSearch:
                 )
             )
 
-    def score(self, assign: Sequence[int], graded: bool = False) -> float:
+    def score(self, assign: Sequence[int | tuple[int, ...]], graded: bool = False) -> float:
         """Mean over tasks of the fraction of trajectories the map explains; ``assign[k]`` is
-        the group of symbol ``k`` or -1. ``graded``: an unexplained success earns half the
-        fraction of the FSM's depth it reached (module docstring)."""
-        return float(self.scores([list(assign)], graded)[0])
+        the group of symbol ``k`` (-1: none) or a tuple of its groups. ``graded``: an
+        unexplained success earns half the fraction of the FSM's depth it reached (module
+        docstring)."""
+        return float(self.scores([assign], graded)[0])
 
-    def scores(self, assigns: Sequence[Sequence[int]], graded: bool = False) -> np.ndarray:
+    def scores(
+        self, assigns: Sequence[Sequence[int | tuple[int, ...]]], graded: bool = False
+    ) -> np.ndarray:
         """``score`` of many maps at once (one batched monitor run per task and chunk)."""
-        out = np.zeros(len(assigns), dtype=np.float64)
+        maps = [_as_map(a) for a in assigns]
+        out = np.zeros(len(maps), dtype=np.float64)
         if not self.tasks:
             return out + 1.0
-        for lo in range(0, len(assigns), _CHUNK):
-            out[lo : lo + _CHUNK] = self._scores(assigns[lo : lo + _CHUNK], graded)
+        for lo in range(0, len(maps), _CHUNK):
+            out[lo : lo + _CHUNK] = self._scores(maps[lo : lo + _CHUNK], graded)
         return out
 
-    def _scores(self, assigns: Sequence[Sequence[int]], graded: bool) -> np.ndarray:
+    def _scores(self, assigns: Sequence[Map], graded: bool) -> np.ndarray:
         a = len(assigns)
         col = np.full((a, self.n_groups + 1), -1, dtype=np.int64)
         for i, assign in enumerate(assigns):
-            for k, group in enumerate(assign):
-                if group >= 0:
-                    col[i, group] = k
+            for k, groups in enumerate(assign):
+                col[i, list(groups)] = k
         total = np.zeros(a, dtype=np.float64)
         for runs in self.tasks:
             n = len(runs.success)
             first = col[np.arange(a)[:, None], runs.first[None]].reshape(-1)
             first = np.where(first >= 0, runs.columns[np.maximum(first, 0)], -1)
             # The events of the mapped groups only (each group's events are indexed once),
-            # in order of (map, trajectory, time); then those that repeat the last labelled
-            # state (the first one included) are dropped: they change nothing (``_compress``;
-            # one group per symbol, so equal labels are the same group).
+            # in order of (map, trajectory, time); then those that repeat the labels of the
+            # last labelled state (the first one included) are dropped: they change nothing
+            # (``tl.monitor``; ``_compress``).
             idx, key, sym = [], [], []
             for i, assign in enumerate(assigns):
-                for k, group in enumerate(assign):
-                    if group >= 0 and runs.columns[k] >= 0:
+                for k, groups in enumerate(assign):
+                    if runs.columns[k] < 0:
+                        continue
+                    for group in groups:
                         here = runs.by_group[group]
                         idx.append(here)
                         key.append(i * n + runs.ev_row[here])
@@ -278,24 +308,20 @@ class AgreementSearch:
             total += value.reshape(a, n).mean(axis=1)
         return total / len(self.tasks)
 
-    def _trials(self, assign: Sequence[int], k: int) -> tuple[list[int], list[list[int]]]:
-        """Every group (and -1, none) symbol ``k`` may take with the rest of ``assign``
+    def _trials(self, assign: Map, k: int) -> tuple[list[int], list[Map]]:
+        """Every group (and -1, none) symbol ``k`` may take alone with the rest of ``assign``
         fixed (one-to-one), and the maps that gives."""
-        taken = (set(assign[:k]) | set(assign[k + 1 :])) - {-1}
+        taken = _taken(assign, k)
         groups = [g for g in range(-1, self.n_groups) if g not in taken]
-        trials = []
-        for group in groups:
-            trial = list(assign)
-            trial[k] = group
-            trials.append(trial)
+        trials = [_with(assign, k, (g,) if g >= 0 else ()) for g in groups]
         return groups, trials
 
-    def _sweep_all(self, assign: list[int], graded: bool) -> tuple[list[int], float]:
+    def _sweep_all(self, assign: Map, graded: bool) -> tuple[Map, float]:
         best = self.score(assign, graded)
         for _ in range(4 * len(self.symbols) + 4):
             changed = False
             for k in range(len(self.symbols)):
-                groups, trials = self._trials(assign, k)
+                _, trials = self._trials(assign, k)
                 values = self.scores(trials, graded)
                 i = int(np.argmax(values))
                 if values[i] > best + 1e-12:
@@ -304,14 +330,57 @@ class AgreementSearch:
                 break
         return assign, best
 
-    def best_choices(self, assign: Sequence[int], value: float) -> list[list[int]]:
-        """For each symbol, every group (-1: none) that scores ``value`` in its place with
-        the rest of ``assign`` fixed."""
+    def _grow(self, assign: Map, best: float, views: int) -> tuple[Map, float]:
+        """Give symbols more groups (other views of one state that ``f_theta`` keeps apart,
+        e.g. a cell seen with and without a key) while that explains more, up to ``views``
+        groups a symbol."""
+        for _ in range(len(self.symbols) * max(views - 1, 0)):
+            if best >= 1.0 - 1e-12:
+                break
+            changed = False
+            for k in range(len(self.symbols)):
+                if not assign[k] or len(assign[k]) >= views:
+                    continue
+                taken = _taken(assign, k) | set(assign[k])
+                groups = [g for g in range(self.n_groups) if g not in taken]
+                if not groups:
+                    continue
+                trials = [_with(assign, k, (*assign[k], g)) for g in groups]
+                values = self.scores(trials)
+                i = int(np.argmax(values))
+                if values[i] > best + 1e-12:
+                    assign, best, changed = trials[i], float(values[i]), True
+            if not changed:
+                break
+        return assign, best
+
+    def other_symbols(self, assign: Map, k: int, group: int, value: float) -> list[int]:
+        """The other symbols whose groups ``group`` may join instead of symbol ``k``'s, with
+        the rest of ``assign`` fixed, and still score ``value`` (with views, a group's symbol
+        may be open where the group is not)."""
+        rest = tuple(g for g in assign[k] if g != group)
+        others = [j for j in range(len(self.symbols)) if j != k]
+        trials = [_with(_with(assign, k, rest), j, (*assign[j], group)) for j in others]
+        values = self.scores(trials) if trials else np.zeros(0)
+        return [j for j, v in zip(others, values, strict=True) if v > value - 1e-12]
+
+    def best_choices(
+        self, assign: Sequence[int | tuple[int, ...]], value: float
+    ) -> list[list[list[int]]]:
+        """For each symbol and each of its groups, every group (-1: none) that scores
+        ``value`` in that group's place with the rest of ``assign`` fixed."""
+        assign = _as_map(assign)
         out = []
         for k in range(len(self.symbols)):
-            groups, trials = self._trials(assign, k)
-            values = self.scores(trials)
-            out.append([g for g, v in zip(groups, values, strict=True) if v > value - 1e-12])
+            here = []
+            for group in assign[k]:
+                rest = tuple(g for g in assign[k] if g != group)
+                taken = _taken(assign, k) | set(rest)
+                groups = [g for g in range(-1, self.n_groups) if g not in taken]
+                trials = [_with(assign, k, (*rest, g) if g >= 0 else rest) for g in groups]
+                values = self.scores(trials)
+                here.append([g for g, v in zip(groups, values, strict=True) if v > value - 1e-12])
+            out.append(here)
         return out
 
     def _start(self, rng: np.random.Generator) -> list[int]:
@@ -342,19 +411,20 @@ class AgreementSearch:
                 assign[i] = int(free.pop())
         return assign
 
-    def run(self, rng: np.random.Generator, restarts: int) -> tuple[list[int], float]:
-        """The best map of ``restarts`` starts (module docstring) and its score."""
-        best_assign: list[int] = [-1] * len(self.symbols)
+    def run(self, rng: np.random.Generator, restarts: int, views: int = 1) -> tuple[Map, float]:
+        """The best map of ``restarts`` starts (module docstring), then grown to up to
+        ``views`` groups a symbol (``_grow``), and its score."""
+        best_assign: Map = [()] * len(self.symbols)
         best = self.score(best_assign)
         for _ in range(max(1, int(restarts))):
             if best >= 1.0 - 1e-12:
                 break
-            start = self._start(rng)
+            start = _as_map(self._start(rng))
             assign, _ = self._sweep_all(start, graded=True)
             assign, value = self._sweep_all(assign, graded=False)
             if value > best + 1e-12:
                 best_assign, best = assign, value
-        return best_assign, best
+        return self._grow(best_assign, best, views)
 
 
 @dataclass
@@ -364,8 +434,8 @@ class AgreementResult:
     states: list[ProvenState]
     agreement: float
     """The score of the best map found."""
-    claimed: dict[str, int]
-    """symbol -> index in ``states`` of the state claimed for it."""
+    claimed: dict[str, list[int]]
+    """symbol -> indices in ``states`` of the states claimed for it."""
 
 
 def agreement_states(
@@ -380,6 +450,7 @@ def agreement_states(
     per_task: int = DEFAULT_PER_TASK,
     restarts: int = DEFAULT_RESTARTS,
     min_agreement: float = DEFAULT_MIN_AGREEMENT,
+    views: int = DEFAULT_VIEWS,
 ) -> AgreementResult:
     """The agreement states of the stored ``trajectories`` (module docstring).
 
@@ -429,7 +500,7 @@ def agreement_states(
         per_task_groups[tr.task].append(group_of_obs[offsets[j] : offsets[j + 1]])
         per_task_wins[tr.task].append(bool(tr.success))
     search = AgreementSearch(per_task_groups, per_task_wins, task_fsms, n_groups)
-    assign, value = search.run(rng, restarts)
+    assign, value = search.run(rng, restarts, views)
     if value < min_agreement:
         return AgreementResult([], value, {})
     if orbits is None:
@@ -438,39 +509,44 @@ def agreement_states(
         orbits = symbol_orbits(task_fsms)
     choices = search.best_choices(assign, value)
     states: list[ProvenState] = []
-    claimed: dict[str, int] = {}
+    claimed: dict[str, list[int]] = {}
     for k, symbol in enumerate(search.symbols):
-        group = assign[k]
-        if group < 0 or choices[k] != [group]:
-            continue
-        if is_known(head_z[group], known, similarity):
-            continue
-        row = int(first[head_rows[group]])
-        j = int(np.searchsorted(offsets, row, side="right") - 1)
-        # the latest stored success that holds the head, for the evaluator's look-up
-        holders = [
-            i
-            for i, tr in enumerate(chosen)
-            if tr.success and np.any(inverse[offsets[i] : offsets[i + 1]] == head_rows[group])
-        ]
-        if holders:
-            j = max(holders, key=lambda i: chosen[i].episode_id)
-            row = int(
-                offsets[j]
-                + np.flatnonzero(inverse[offsets[j] : offsets[j + 1]] == head_rows[group])[0]
+        for group, alternatives in zip(assign[k], choices[k], strict=True):
+            if alternatives != [group] or is_known(head_z[group], known, similarity):
+                continue
+            # the latest stored success that holds the head, for the evaluator's look-up
+            head = head_rows[group]
+            j = max(
+                (
+                    i
+                    for i, tr in enumerate(chosen)
+                    if tr.success and np.any(inverse[offsets[i] : offsets[i + 1]] == head)
+                ),
+                key=lambda i: chosen[i].episode_id,
             )
-        tr = chosen[j]
-        claimed[symbol] = len(states)
-        states.append(
-            ProvenState(
-                kind="agreement",
-                obs=allobs[row].copy(),
-                embedding=head_z[group].copy(),
-                episode_id=int(tr.episode_id),
-                t=int(row - offsets[j]),
-                tasks=tuple(k2 for k2, f in enumerate(task_fsms) if symbol in symbols_of(f)),
-                successes=int(visits[head_rows[group]]),
-                may_be=frozenset(orbits.get(symbol, {symbol})),
+            t = int(np.flatnonzero(inverse[offsets[j] : offsets[j + 1]] == head)[0])
+            claimed.setdefault(symbol, []).append(len(states))
+            states.append(
+                ProvenState(
+                    kind="agreement",
+                    obs=chosen[j].obs[t].copy(),
+                    embedding=head_z[group].copy(),
+                    episode_id=int(chosen[j].episode_id),
+                    t=t,
+                    tasks=tuple(i for i, f in enumerate(task_fsms) if symbol in symbols_of(f)),
+                    successes=int(visits[head]),
+                    may_be=frozenset().union(
+                        *(
+                            orbits.get(x, {x})
+                            for x in [
+                                symbol,
+                                *(
+                                    search.symbols[j]
+                                    for j in search.other_symbols(assign, k, group, value)
+                                ),
+                            ]
+                        )
+                    ),
+                )
             )
-        )
     return AgreementResult(states, value, claimed)

@@ -298,7 +298,7 @@ class LearnerConfig(ConfigFile):
     Like the proven states, they change nothing the learner does, count in ``accuracy`` (not
     in ``accuracy_rebuilt``), are named by agreement (``ground.matching.extend``) and join the
     labeling function without an FF head."""
-    agreement_every: int = 500_000
+    agreement_every: int = 1_000_000
     """Environment steps between agreement searches (a cadence of the learner's own, saved in
     checkpoints); a run also searches when it is evaluated at its end. 0: only at the end."""
     agreement_candidates: int = 300
@@ -310,6 +310,9 @@ class LearnerConfig(ConfigFile):
     agreement_restarts: int = 8
     """Starts of the search's coordinate ascent (it stops at the first map that explains every
     trajectory read)."""
+    agreement_views: int = 3
+    """The most groups of observations (views that ``f_theta`` keeps apart) one symbol may
+    take in the search."""
     agreement_min: float = 1.0
     """A map that explains less than this fraction of the trajectories read claims nothing.
     In a deterministic environment the true map explains every one (when each symbol's views
@@ -410,7 +413,7 @@ class LearnerConfig(ConfigFile):
         if self.agreement_every < 0:
             raise ConfigError("agreement_every", "must be >= 0 (0: only at a run's end)")
         _positive(self, "", ["agreement_candidates", "agreement_trajectories"])
-        _positive(self, "", ["agreement_restarts"])
+        _positive(self, "", ["agreement_restarts", "agreement_views"])
         _unit_interval(self, "", ["agreement_min"])
         if self.node_turn_steps < 0:
             raise ConfigError("node_turn_steps", "must be >= 0 (0 turns it off)")

@@ -413,6 +413,7 @@ class Grounder:
             per_task=cfg.agreement_trajectories,
             restarts=cfg.agreement_restarts,
             min_agreement=cfg.agreement_min,
+            views=cfg.agreement_views,
         )
         self.agreed = [dataclasses.replace(p, obs=p.obs.copy()) for p in result.states]
         self._agreed_at = self.env_steps
