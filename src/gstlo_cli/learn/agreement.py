@@ -3,19 +3,21 @@
 Not in the paper. DESIGN.md section 6 asks that every labeling be checked against the stored
 trajectories (the task monitor, run over the labels a labeling gives each stored state, must
 give each trajectory's success bit) and that the agreement rank candidates. Here it searches:
-among groups of stored observations, find the one-to-one map symbol -> group that explains the
-most stored trajectories, and claim, for each symbol, the group that no other group (and no
-group at all) could replace with the rest of the map held fixed. It needs nothing but the
+among groups of stored observations, find the one-to-one map of symbols to groups that explains
+the most stored trajectories, and claim each group of it that no other group (and no group at
+all) could replace with the rest of the map held fixed. It needs nothing but the
 stored observations, the success bits and the task formulas, like ``learn.proven``, and like
 it changes nothing the learner does.
 
 Why (docs/benchmarks.md, "Agreement states"): in Room the contrast of eq. 5 separates the
 successes of the long tasks from their failures by the cells every success crosses (the way
-through a lock) rather than by the letters, so ``S_I`` holds route cells. Measured offline on
-the 18 final checkpoints of the "Other maps" runs, the true letters' groups explain every
-stored trajectory there, and each letter's group is the only group that does with the other
-letters held fixed, while a route cell in a letter's place leaves some success completing too
-early, too late or not at all.
+through a lock) rather than by the letters, so ``S_I`` holds route cells. But a route cell in
+a letter's place explains fewer stored trajectories: some success then completes too early,
+too late or not at all. On 16 of the 18 final checkpoints of the "Other maps" runs, the true
+letters' groups explain every stored trajectory read; moved one at a time to every other group
+with the rest held fixed, a letter's group was the only one that still explained them all for
+51 of those 80 letters (for the others another group ties with it, or the letter's views are
+split over several groups).
 
 The method:
 
