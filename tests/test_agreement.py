@@ -11,9 +11,11 @@ import json
 
 import numpy as np
 import pytest
+import torch
 from typer.testing import CliRunner
 
 from gstlo_cli.cli.app import app
+from gstlo_cli.evaluate.rundir import read_jsonl
 from gstlo_cli.ground.matching import trajectory_agreement
 from gstlo_cli.learn.agreement import AgreementSearch, agreement_states
 from gstlo_cli.learn.buffers import Trajectory
@@ -92,6 +94,35 @@ def test_the_search_scores_a_map_as_the_monitor_of_the_matching_does(formula):
     assert search.scores([truth, truth])[1] == 1.0
 
 
+@pytest.mark.parametrize("formula", ["a;b", "a&b;c", "(a|b);c", "a;b|c;d"])
+def test_maps_with_several_groups_a_symbol_and_steps_in_no_group_score_as_the_monitor(formula):
+    """Cells 6 and 7 are in no group (the search's ``n_groups`` stands for none); a symbol
+    may hold several groups (views), all read as that symbol."""
+    letters = {1: "a", 4: "b", 3: "c", 5: "d"}
+    fsm = compile_fsm(formula)
+    trajs, cells = walks(formula, letters, 150, seed=4)
+    n_groups = 6
+    groups = [np.minimum(np.array(c), n_groups) for c in cells]
+    search = AgreementSearch([groups], [[t.success for t in trajs]], [fsm], n_groups)
+    runs = [
+        ([[c] if c < n_groups else [] for c in cs], t.success)
+        for cs, t in zip(cells, trajs, strict=True)
+    ]
+    rng = np.random.default_rng(1)
+    maps = []
+    for _ in range(60):  # more than one batch of the search
+        owner = rng.integers(-1, len(search.symbols), size=n_groups)
+        maps.append(
+            [tuple(int(g) for g in np.flatnonzero(owner == k)) for k in range(len(search.symbols))]
+        )
+    values = search.scores(maps)
+    for assign, value in zip(maps, values, strict=True):
+        labeling = {g: search.symbols[k] for k, groups_k in enumerate(assign) for g in groups_k}
+        assert value == pytest.approx(trajectory_agreement(labeling, fsm, runs))
+        assert search.score(assign) == pytest.approx(value)
+        assert search.score(assign, graded=True) >= value - 1e-12
+
+
 def test_the_search_claims_the_letters_of_a_sequence_from_the_success_bits():
     letters = {2: "a", 6: "b"}
     trajs, _ = walks("a;b", letters, 200, seed=2)
@@ -139,6 +170,10 @@ def test_known_states_are_not_claimed_again_and_noise_claims_nothing():
 
 
 runner = CliRunner()
+JUDGED = {"accuracy", "naming_accuracy", "proven_states", "agreement_states", "named"} | {
+    "labelings_fitting",
+    "wall_seconds",
+}
 TINY = ["--size", "5", "--letters", "2", "--envs", "4", "--max-steps", "30"]
 FAST = (
     'exploration = "random"\nmetrics_every = 500\n'
@@ -170,6 +205,30 @@ def test_a_real_run_s_agreement_states_are_letters_named_by_the_runs(tmp_path, m
     again = json.loads(resumed.stdout)
     for key in ("accuracy", "agreement_states", "important_state_table", "labeling"):
         assert again[key] == summary[key], key
+    # a search in the middle of the run (agreement_every), saved in the checkpoint: the
+    # resumed run reports what the uninterrupted one reports, and learns what a run without
+    # the search learns
+    config.write_text("agreement_every = 800\n" + config.read_text())
+    whole = runner.invoke(app, ["ground", *common, "--steps", "2000", "--out", "whole2"])
+    # (stopped at a checkpoint of the uninterrupted run: a resume starts fresh episodes)
+    part = runner.invoke(app, ["ground", *common, "--steps", "1000", "--out", "part2"])
+    assert whole.exit_code in (0, 1) and part.exit_code in (0, 1), whole.output + part.output
+    state = torch.load(tmp_path / "part2" / "checkpoint.pt", weights_only=False)
+    meta = state["grounder"]["meta"]
+    assert meta["agreed_at"] == 800 and meta["next_agree"] == 1600
+    assert len(meta["agreed"]) == len(state["grounder"]["agreed_obs"]) > 0
+    resumed = runner.invoke(app, ["ground", "--resume", "part2", "--steps", "2000", "--json"])
+    a, b = json.loads(whole.stdout), json.loads(resumed.stdout)
+    for key in ("accuracy", "agreement_states", "important_state_table", "labeling"):
+        assert a[key] == b[key], key
+    learned = [
+        {k: v for k, v in r.items() if k not in JUDGED}
+        for r in read_jsonl(tmp_path / "whole2" / "metrics.jsonl")
+    ]
+    assert learned == [
+        {k: v for k, v in r.items() if k not in JUDGED}
+        for r in read_jsonl(tmp_path / "whole" / "metrics.jsonl")
+    ]
     # off, the run has none
     config.write_text("agreement_states = false\n" + config.read_text())
     off = runner.invoke(app, ["ground", *common, "--steps", "2000", "--out", "off"])

@@ -56,8 +56,9 @@ The method:
   claimed again.
 
 Decisions: at most ``views`` groups per symbol; the search is local, so it may miss the best
-map (restarts); it runs on a cadence of the learner's own (``LearnerConfig.agreement_every``) and
-at the end of a run, and its result is saved in checkpoints.
+map (restarts); it runs on a cadence of the learner's own (``LearnerConfig.agreement_every``),
+whose result checkpoints save, and when a run is evaluated at its end, which a resumed run
+makes again with the same draws (its generator is seeded by the run's seed and the step).
 """
 
 from __future__ import annotations
