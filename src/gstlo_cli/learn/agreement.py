@@ -319,16 +319,25 @@ class AgreementSearch:
         trials = [_with(assign, k, (g,) if g >= 0 else ()) for g in groups]
         return groups, trials
 
+    def _better(
+        self, assign: Map, best: float, trials: list[Map], graded: bool = False
+    ) -> tuple[Map, float, bool]:
+        """The best of ``trials`` if it scores more than ``best``, else ``assign``."""
+        if not trials:
+            return assign, best, False
+        values = self.scores(trials, graded)
+        i = int(np.argmax(values))
+        if values[i] > best + 1e-12:
+            return trials[i], float(values[i]), True
+        return assign, best, False
+
     def _sweep_all(self, assign: Map, graded: bool) -> tuple[Map, float]:
         best = self.score(assign, graded)
         for _ in range(4 * len(self.symbols) + 4):
             changed = False
             for k in range(len(self.symbols)):
-                _, trials = self._trials(assign, k)
-                values = self.scores(trials, graded)
-                i = int(np.argmax(values))
-                if values[i] > best + 1e-12:
-                    assign, best, changed = trials[i], float(values[i]), True
+                assign, best, moved = self._better(assign, best, self._trials(assign, k)[1], graded)
+                changed |= moved
             if not changed:
                 break
         return assign, best
@@ -345,14 +354,13 @@ class AgreementSearch:
                 if not assign[k] or len(assign[k]) >= views:
                     continue
                 taken = _taken(assign, k) | set(assign[k])
-                groups = [g for g in range(self.n_groups) if g not in taken]
-                if not groups:
-                    continue
-                trials = [_with(assign, k, (*assign[k], g)) for g in groups]
-                values = self.scores(trials)
-                i = int(np.argmax(values))
-                if values[i] > best + 1e-12:
-                    assign, best, changed = trials[i], float(values[i]), True
+                trials = [
+                    _with(assign, k, (*assign[k], g))
+                    for g in range(self.n_groups)
+                    if g not in taken
+                ]
+                assign, best, moved = self._better(assign, best, trials)
+                changed |= moved
             if not changed:
                 break
         return assign, best

@@ -370,14 +370,18 @@ class Grounder:
         are none of those, all with their embeddings of now. They change nothing the learner
         does."""
         out = self._proven_and_kept()
-        agreed = self.agreed if self.config.agreement_states else []
-        if not agreed:
+        return self._add_new(out, self.agreed if self.config.agreement_states else [])
+
+    def _add_new(self, out: list[Any], more: list[Any]) -> list[Any]:
+        """``out`` and then those of ``more`` (proven or agreement states) that are neither in
+        ``S_I`` nor like one before them, with their embeddings of now."""
+        if not more:
             return out
         from gstlo_cli.learn.proven import is_known
 
         sim = self.config.similarity
-        z = self.representation.embed(np.stack([p.obs for p in agreed]))
-        for p, e in zip(agreed, z, strict=True):
+        z = self.representation.embed(np.stack([p.obs for p in more]))
+        for p, e in zip(more, z, strict=True):
             if is_known(e, np.concatenate([self._si_emb, *(q.embedding[None] for q in out)]), sim):
                 continue
             out.append(dataclasses.replace(p, embedding=e))
@@ -433,17 +437,7 @@ class Grounder:
         kept = [
             p for p in self.kept if (cfg.end_states if p.kind == "end" else cfg.necessary_states)
         ]
-        if not kept:
-            return out
-        from gstlo_cli.learn.proven import is_known
-
-        sim = cfg.similarity
-        z = self.representation.embed(np.stack([p.obs for p in kept]))
-        for p, e in zip(kept, z, strict=True):
-            if is_known(e, np.concatenate([self._si_emb, *(q.embedding[None] for q in out)]), sim):
-                continue
-            out.append(dataclasses.replace(p, embedding=e))
-        return out
+        return self._add_new(out, kept)
 
     def _keep_proven(self) -> None:
         """Keep the proven states of now that are none of those kept (``keep_proven_every``):
@@ -1308,29 +1302,9 @@ class Grounder:
             ],
             "rng": self.rng.bit_generator.state,
             "ff_finished": self._ff_finished,
-            "kept_proven": [
-                {
-                    "kind": p.kind,
-                    "episode_id": p.episode_id,
-                    "t": p.t,
-                    "tasks": list(p.tasks),
-                    "successes": p.successes,
-                    "may_be": sorted(p.may_be),
-                }
-                for p in self.kept
-            ],
+            "kept_proven": _states_meta(self.kept),
             "next_keep": self._next_keep,
-            "agreed": [
-                {
-                    "kind": p.kind,
-                    "episode_id": p.episode_id,
-                    "t": p.t,
-                    "tasks": list(p.tasks),
-                    "successes": p.successes,
-                    "may_be": sorted(p.may_be),
-                }
-                for p in self.agreed
-            ],
+            "agreed": _states_meta(self.agreed),
             "agreed_at": self._agreed_at,
             "next_agree": self._next_agree,
             "restarts": self.restarts,
@@ -1342,12 +1316,8 @@ class Grounder:
             "si_obs": torch.from_numpy(np.stack([s.obs for s in self.S_I]))
             if self.S_I
             else torch.zeros((0, *self.obs_shape), dtype=torch.uint8),
-            "kept_obs": torch.from_numpy(np.stack([p.obs for p in self.kept]))
-            if self.kept
-            else torch.zeros((0, *self.obs_shape), dtype=torch.uint8),
-            "agreed_obs": torch.from_numpy(np.stack([p.obs for p in self.agreed]))
-            if self.agreed
-            else torch.zeros((0, *self.obs_shape), dtype=torch.uint8),
+            "kept_obs": self._states_obs(self.kept),
+            "agreed_obs": self._states_obs(self.agreed),
             "pending_obs": [
                 torch.from_numpy(np.stack([c.obs for c in p]))
                 if p
@@ -1372,6 +1342,31 @@ class Grounder:
             "negative": tensor_tree(self.negative.state_dict()),
             "torch_rng": torch.get_rng_state(),
         }
+
+    def _states_obs(self, states: list[Any]) -> torch.Tensor:
+        """uint8 [N, H, W, C]: the observations of proven or agreement states, for a checkpoint."""
+        if not states:
+            return torch.zeros((0, *self.obs_shape), dtype=torch.uint8)
+        return torch.from_numpy(np.stack([p.obs for p in states]))
+
+    def _states_from(self, meta: list[dict[str, Any]], obs: torch.Tensor | None) -> list[Any]:
+        """Proven or agreement states from ``_states_meta`` and ``_states_obs`` (embeddings are
+        made again when they are read, with the ``f_theta`` of then)."""
+        from gstlo_cli.learn.proven import ProvenState
+
+        return [
+            ProvenState(
+                kind=d["kind"],
+                obs=obs.numpy()[i].copy(),
+                embedding=np.zeros(self.representation.dim, dtype=np.float32),
+                episode_id=int(d["episode_id"]),
+                t=int(d["t"]),
+                tasks=tuple(d["tasks"]),
+                successes=int(d["successes"]),
+                may_be=frozenset(d["may_be"]),
+            )
+            for i, d in enumerate(meta)
+        ]
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore ``state_dict``; the next ``run`` starts fresh episodes (module docstring)."""
@@ -1407,41 +1402,13 @@ class Grounder:
         self.rng.bit_generator.state = meta["rng"]
         self._ff_finished = bool(meta.get("ff_finished", False))
         # checkpoints written before 2026-12-18 keep no proven states
-        from gstlo_cli.learn.proven import ProvenState
-
-        kept_obs = state["kept_obs"].numpy() if "kept_obs" in state else None
-        self.kept = [
-            ProvenState(
-                kind=d["kind"],
-                obs=kept_obs[i].copy(),
-                embedding=np.zeros(self.representation.dim, dtype=np.float32),
-                episode_id=int(d["episode_id"]),
-                t=int(d["t"]),
-                tasks=tuple(d["tasks"]),
-                successes=int(d["successes"]),
-                may_be=frozenset(d["may_be"]),
-            )
-            for i, d in enumerate(meta.get("kept_proven", []))
-        ]
+        self.kept = self._states_from(meta.get("kept_proven", []), state.get("kept_obs"))
         every = self.config.keep_proven_every
         self._next_keep = int(
             meta.get("next_keep", (self.env_steps // every + 1) * every if every else 0)
         )
         # checkpoints written before 2026-12-22 hold no agreement search
-        agreed_obs = state["agreed_obs"].numpy() if "agreed_obs" in state else None
-        self.agreed = [
-            ProvenState(
-                kind=d["kind"],
-                obs=agreed_obs[i].copy(),
-                embedding=np.zeros(self.representation.dim, dtype=np.float32),
-                episode_id=int(d["episode_id"]),
-                t=int(d["t"]),
-                tasks=tuple(d["tasks"]),
-                successes=int(d["successes"]),
-                may_be=frozenset(d["may_be"]),
-            )
-            for i, d in enumerate(meta.get("agreed", []))
-        ]
+        self.agreed = self._states_from(meta.get("agreed", []), state.get("agreed_obs"))
         self._agreed_at = int(meta.get("agreed_at", -1))
         every = self.config.agreement_every
         self._next_agree = int(
@@ -1563,3 +1530,18 @@ def _jsonable(v: Any) -> Any:
     if isinstance(v, list | tuple):
         return [_jsonable(x) for x in v]
     return v
+
+
+def _states_meta(states: list[Any]) -> list[dict[str, Any]]:
+    """The JSON-able part of proven or agreement states, for a checkpoint."""
+    return [
+        {
+            "kind": p.kind,
+            "episode_id": p.episode_id,
+            "t": p.t,
+            "tasks": list(p.tasks),
+            "successes": p.successes,
+            "may_be": sorted(p.may_be),
+        }
+        for p in states
+    ]
