@@ -80,7 +80,7 @@ DEFAULT_RESTARTS = 8
 DEFAULT_MIN_AGREEMENT = 1.0
 DEFAULT_VIEWS = 3
 _CHUNK = 24
-"""Maps scored in one batched monitor run (memory: chunk x trajectories x events)."""
+"""Maps scored in one batched monitor run (memory: chunk x trajectories x labelled events)."""
 
 
 Map = list[tuple[int, ...]]
@@ -108,7 +108,7 @@ class _TaskRuns:
 
     fsm: nx.DiGraph
     columns: np.ndarray
-    """int [S]: for each symbol of the search, its column in this task's monitor, or -1."""
+    """int [S]: each symbol of the search (its own index) where this task uses it, else -1."""
     first: np.ndarray
     """int [N]: the group of each trajectory's first observation (G: none)."""
     ev_row: np.ndarray
