@@ -215,6 +215,20 @@ class AgreementSearch:
                 )
             )
 
+        # for ``_start``: the last symbols, and the groups where stored successes end, the
+        # most common first
+        from gstlo_cli.ground.matching import last_symbols
+
+        lasts = set().union(*(last_symbols(runs.fsm) for runs in self.tasks))
+        self._lasts = [i for i, x in enumerate(self.symbols) if x in lasts]
+        ends: dict[int, int] = {}
+        for runs in self.tasks:
+            final = np.where(runs.success, runs.final, self.n_groups)
+            for group, count in zip(*np.unique(final, return_counts=True), strict=True):
+                if group < self.n_groups:
+                    ends[int(group)] = ends.get(int(group), 0) + int(count)
+        self._ends = sorted(ends, key=lambda x: (-ends[x], x))
+
     def score(self, assign: Sequence[int | tuple[int, ...]], graded: bool = False) -> float:
         """Mean over tasks of the fraction of trajectories the map explains; ``assign[k]`` is
         the group of symbol ``k`` (-1: none) or a tuple of its groups. ``graded``: an
@@ -311,12 +325,14 @@ class AgreementSearch:
             total += value.reshape(a, n).mean(axis=1)
         return total / len(self.tasks)
 
-    def _trials(self, assign: Map, k: int) -> tuple[list[int], list[Map]]:
-        """Every group (and -1, none) symbol ``k`` may take alone with the rest of ``assign``
-        fixed (one-to-one), and the maps that gives."""
-        taken = _taken(assign, k)
+    def _trials(
+        self, assign: Map, k: int, rest: tuple[int, ...] = ()
+    ) -> tuple[list[int], list[Map]]:
+        """Every group (and -1, none) symbol ``k`` may take beside its groups ``rest``, with
+        the other symbols of ``assign`` fixed (one-to-one), and the maps that gives."""
+        taken = _taken(assign, k) | set(rest)
         groups = [g for g in range(-1, self.n_groups) if g not in taken]
-        trials = [_with(assign, k, (g,) if g >= 0 else ()) for g in groups]
+        trials = [_with(assign, k, (*rest, g) if g >= 0 else rest) for g in groups]
         return groups, trials
 
     def _better(
@@ -386,9 +402,7 @@ class AgreementSearch:
             here = []
             for group in assign[k]:
                 rest = tuple(g for g in assign[k] if g != group)
-                taken = _taken(assign, k) | set(rest)
-                groups = [g for g in range(-1, self.n_groups) if g not in taken]
-                trials = [_with(assign, k, (*rest, g) if g >= 0 else rest) for g in groups]
+                groups, trials = self._trials(assign, k, rest)
                 values = self.scores(trials)
                 here.append([g for g, v in zip(groups, values, strict=True) if v > value - 1e-12])
             out.append(here)
@@ -399,22 +413,10 @@ class AgreementSearch:
         successes end, the most common first (a success ends where its task completed, at a
         state of a last symbol: ``learn.proven``'s end states), the other symbols random
         groups."""
-        from gstlo_cli.ground.matching import last_symbols
-
         k = len(self.symbols)
         assign = [-1] * k
-        ends: dict[int, int] = {}
-        lasts: set[str] = set()
-        for runs in self.tasks:
-            lasts |= set(last_symbols(runs.fsm))
-            final = np.where(runs.success, runs.final, self.n_groups)
-            for group, count in zip(*np.unique(final, return_counts=True), strict=True):
-                if group < self.n_groups:
-                    ends[int(group)] = ends.get(int(group), 0) + int(count)
-        ranked = sorted(ends, key=lambda x: (-ends[x], x))
-        order = [i for i, s in enumerate(self.symbols) if s in lasts]
-        order = [order[i] for i in rng.permutation(len(order))]
-        for i, group in zip(order, ranked, strict=False):
+        order = [self._lasts[i] for i in rng.permutation(len(self._lasts))]
+        for i, group in zip(order, self._ends, strict=False):
             assign[i] = group
         free = [g for g in rng.permutation(self.n_groups).tolist() if g not in assign]
         for i in range(k):
@@ -536,6 +538,9 @@ def agreement_states(
                 key=lambda i: chosen[i].episode_id,
             )
             t = int(np.flatnonzero(inverse[offsets[j] : offsets[j + 1]] == head)[0])
+            names = [symbol] + [
+                search.symbols[i] for i in search.other_symbols(assign, k, group, value)
+            ]
             claimed.setdefault(symbol, []).append(len(states))
             states.append(
                 ProvenState(
@@ -546,18 +551,7 @@ def agreement_states(
                     t=t,
                     tasks=tuple(i for i, f in enumerate(task_fsms) if symbol in symbols_of(f)),
                     successes=int(visits[head]),
-                    may_be=frozenset().union(
-                        *(
-                            orbits.get(x, {x})
-                            for x in [
-                                symbol,
-                                *(
-                                    search.symbols[j]
-                                    for j in search.other_symbols(assign, k, group, value)
-                                ),
-                            ]
-                        )
-                    ),
+                    may_be=frozenset().union(*(orbits.get(x, {x}) for x in names)),
                 )
             )
     return AgreementResult(states, value, claimed)

@@ -316,8 +316,9 @@ class LearnerConfig(ConfigFile):
     agreement_min: float = 1.0
     """A map that explains less than this fraction of the trajectories read claims nothing.
     In a deterministic environment the true map explains every one (when each symbol's views
-    form one group); on the 18 Room checkpoints measured, every map found below 1 (0.96 to
-    0.99) claimed some state that is no letter of its symbols, and no map at 1 did."""
+    form one group). On the 18 Room checkpoints measured, 8 of the 10 maps found below 1 (0.72
+    to 0.998) would have claimed some state that is no letter of its symbols, and none of the 8
+    maps at 1 did."""
     reopen_incomplete: bool = True
     """Once every task's tree is closed, put back into the frontier (once) each node with fewer
     children than the task language's shape allows at its depth (``RebuiltFSM.incomplete_nodes``:
@@ -412,8 +413,16 @@ class LearnerConfig(ConfigFile):
             raise ConfigError("keep_proven_every", "must be >= 0 (0 turns it off)")
         if self.agreement_every < 0:
             raise ConfigError("agreement_every", "must be >= 0 (0: only at a run's end)")
-        _positive(self, "", ["agreement_candidates", "agreement_trajectories"])
-        _positive(self, "", ["agreement_restarts", "agreement_views"])
+        _positive(
+            self,
+            "",
+            [
+                "agreement_candidates",
+                "agreement_trajectories",
+                "agreement_restarts",
+                "agreement_views",
+            ],
+        )
         _unit_interval(self, "", ["agreement_min"])
         if self.node_turn_steps < 0:
             raise ConfigError("node_turn_steps", "must be >= 0 (0 turns it off)")

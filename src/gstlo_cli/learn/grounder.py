@@ -587,16 +587,14 @@ class Grounder:
                     self._since_round = 0
                     self._train_round()
                 if self.config.keep_proven_every and self.env_steps >= self._next_keep:
-                    every = self.config.keep_proven_every
-                    self._next_keep = (self.env_steps // every + 1) * every
+                    self._next_keep = _next_cadence(self.env_steps, self.config.keep_proven_every)
                     self._keep_proven()
                 if (
                     self.config.agreement_states
                     and self.config.agreement_every
                     and self.env_steps >= self._next_agree
                 ):
-                    every = self.config.agreement_every
-                    self._next_agree = (self.env_steps // every + 1) * every
+                    self._next_agree = _next_cadence(self.env_steps, self.config.agreement_every)
                     self._agree()
                 if on_metrics is not None and self._since_metrics >= self.config.metrics_every:
                     self._since_metrics = 0
@@ -1403,16 +1401,14 @@ class Grounder:
         self._ff_finished = bool(meta.get("ff_finished", False))
         # checkpoints written before 2026-12-18 keep no proven states
         self.kept = self._states_from(meta.get("kept_proven", []), state.get("kept_obs"))
-        every = self.config.keep_proven_every
         self._next_keep = int(
-            meta.get("next_keep", (self.env_steps // every + 1) * every if every else 0)
+            meta.get("next_keep", _next_cadence(self.env_steps, self.config.keep_proven_every))
         )
         # checkpoints written before 2026-12-22 hold no agreement search
         self.agreed = self._states_from(meta.get("agreed", []), state.get("agreed_obs"))
         self._agreed_at = int(meta.get("agreed_at", -1))
-        every = self.config.agreement_every
         self._next_agree = int(
-            meta.get("next_agree", (self.env_steps // every + 1) * every if every else 0)
+            meta.get("next_agree", _next_cadence(self.env_steps, self.config.agreement_every))
         )
         self.restarts = int(meta.get("restarts", 0))
         self._wall = float(meta["wall_seconds"])
@@ -1545,3 +1541,8 @@ def _states_meta(states: list[Any]) -> list[dict[str, Any]]:
         }
         for p in states
     ]
+
+
+def _next_cadence(steps: int, every: int) -> int:
+    """The first multiple of ``every`` after ``steps`` (0 when ``every`` is 0: off)."""
+    return (steps // every + 1) * every if every else 0
