@@ -169,6 +169,36 @@ def test_known_states_are_not_claimed_again_and_noise_claims_nothing():
     assert result.agreement < 1.0 and result.states == []
 
 
+def test_a_search_starts_from_the_last_map_and_keeps_its_claims():
+    """The warm start: on new walks where one random start stops short, a search from the
+    last search's map finds it again at once (no random start is drawn), and a wrong map to
+    start from costs nothing: the random starts follow with their own draws."""
+    letters = {1: "a", 6: "b", 3: "c"}
+    fsm = compile_fsm("a;b;c")
+    trajs, _ = walks("a;b;c", letters, 300, seed=4, steps=60)
+    first = agreement_states(trajs, [fsm], REP.embed, 0.9, np.random.default_rng(0), restarts=1)
+    assert first.agreement == 1.0
+    heads = {s: [int(np.argmax(o[0, :, 0])) for o in h] for s, h in first.heads.items()}
+    assert heads == {"a": [1], "b": [6], "c": [3]}
+    later, _ = walks("a;b;c", letters, 300, seed=5, steps=60)
+    cold = agreement_states(later, [fsm], REP.embed, 0.9, np.random.default_rng(1), restarts=1)
+    assert cold.agreement < 1.0 and cold.states == []
+    rng = np.random.default_rng(1)
+    drawn = rng.bit_generator.state
+    warm = agreement_states(later, [fsm], REP.embed, 0.9, rng, restarts=1, previous=first.heads)
+    assert warm.agreement == 1.0 and rng.bit_generator.state == drawn
+    claimed = {s: [cell_of(warm.states[i]) for i in ix] for s, ix in warm.claimed.items()}
+    assert claimed == {"a": [1], "b": [6], "c": [3]}
+    # a wrong map (a and b swapped, c's image never seen) to start from
+    wrong = {"a": first.heads["b"], "b": first.heads["a"], "c": image(7)[None] * 0}
+    for seed in range(4):
+        cold = agreement_states(later, [fsm], REP.embed, 0.9, np.random.default_rng(seed))
+        warm = agreement_states(
+            later, [fsm], REP.embed, 0.9, np.random.default_rng(seed), previous=wrong
+        )
+        assert warm.agreement >= cold.agreement
+
+
 runner = CliRunner()
 JUDGED = {"accuracy", "naming_accuracy", "proven_states", "agreement_states", "named"} | {
     "labelings_fitting",
@@ -217,6 +247,8 @@ def test_a_real_run_s_agreement_states_are_letters_named_by_the_runs(tmp_path, m
     meta = state["grounder"]["meta"]
     assert meta["agreed_at"] == 800 and meta["next_agree"] == 1600
     assert len(meta["agreed"]) == len(state["grounder"]["agreed_obs"]) > 0
+    # and the map the next search starts from (agreement_warm)
+    assert sum(n for _, n in meta["agree_heads"]) == len(state["grounder"]["agree_heads_obs"]) > 0
     resumed = runner.invoke(app, ["ground", "--resume", "part2", "--steps", "2000", "--json"])
     a, b = json.loads(whole.stdout), json.loads(resumed.stdout)
     for key in ("accuracy", "agreement_states", "important_state_table", "labeling"):

@@ -41,6 +41,11 @@ The method:
 - **Views.** Where ``f_theta`` keeps several views of one state apart (a Room cell seen with
   and without a key), one group per symbol cannot explain every trajectory; so, after the
   ascent, a symbol takes one more group while that explains more, up to ``views`` groups.
+- **Warm start.** A search may first climb from the map the one before it found
+  (``previous``: its groups' head images, each now in the group it would be labelled with).
+  A map that still explains every trajectory is then found again at once, and its claims are
+  kept: online in Room, searches that started afresh lost a map that explained everything
+  (docs/benchmarks.md). The random starts follow with the draws they would have had.
 - **Claims.** For each group of the best map found that is the only best choice in its place
   (every other group, and none, scores lower with the rest fixed), the group's head is an
   agreement state. It ``may_be`` its symbol, and every other symbol whose groups it could
@@ -64,7 +69,7 @@ makes again with the same draws (its generator is seeded by the run's seed and t
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import networkx as nx
 import numpy as np
@@ -424,11 +429,24 @@ class AgreementSearch:
                 assign[i] = int(free.pop())
         return assign
 
-    def run(self, rng: np.random.Generator, restarts: int, views: int = 1) -> tuple[Map, float]:
+    def run(
+        self,
+        rng: np.random.Generator,
+        restarts: int,
+        views: int = 1,
+        start: Sequence[int | tuple[int, ...]] | None = None,
+    ) -> tuple[Map, float]:
         """The best map of ``restarts`` starts (module docstring), then grown to up to
-        ``views`` groups a symbol (``_grow``), and its score."""
+        ``views`` groups a symbol (``_grow``), and its score. ``start``: a map to climb from
+        first (the last search's, ``agreement_states``' ``previous``); the random starts
+        follow with the same draws, and are not made once a map explains everything, so the
+        result scores at least what it would without ``start`` before growing."""
         best_assign: Map = [()] * len(self.symbols)
         best = self.score(best_assign)
+        if start is not None:
+            assign, value = self._sweep_all(_as_map(start), graded=False)
+            if value > best + 1e-12:
+                best_assign, best = assign, value
         for _ in range(max(1, int(restarts))):
             if best >= 1.0 - 1e-12:
                 break
@@ -449,6 +467,9 @@ class AgreementResult:
     """The score of the best map found."""
     claimed: dict[str, list[int]]
     """symbol -> indices in ``states`` of the states claimed for it."""
+    heads: dict[str, np.ndarray] = field(default_factory=dict)
+    """symbol -> uint8 [n, H, W, C]: the head observations of its groups in the best map found
+    (claims or not), for the next search to start from (``previous``)."""
 
 
 def agreement_states(
@@ -464,12 +485,16 @@ def agreement_states(
     restarts: int = DEFAULT_RESTARTS,
     min_agreement: float = DEFAULT_MIN_AGREEMENT,
     views: int = DEFAULT_VIEWS,
+    previous: Mapping[str, np.ndarray] | None = None,
 ) -> AgreementResult:
     """The agreement states of the stored ``trajectories`` (module docstring).
 
     ``embed``: observations uint8 [N, H, W, C] -> unit rows float32 [N, d] (``f_theta``);
     ``known``: float32 [K, d] embeddings of the known important states; ``orbits``: symbol ->
-    the symbols no run can name apart from it (``symbol_orbits``; computed when not given).
+    the symbols no run can name apart from it (``symbol_orbits``; computed when not given);
+    ``previous``: the ``heads`` of an earlier search. Each head joins the group it would be
+    labelled with now (the nearest head at ``similarity``, by today's ``f_theta``), and that
+    map is the search's first start (``AgreementSearch.run``).
     """
     chosen: list[Trajectory] = []
     for k in range(len(task_fsms)):
@@ -485,7 +510,7 @@ def agreement_states(
             chosen += mine[-max(1, int(per_task)) :]
     wins = [tr for tr in chosen if tr.success]
     if not wins:
-        return AgreementResult([], 0.0, {})
+        return AgreementResult([], 0.0, {}, dict(previous or {}))
     allobs = np.concatenate([tr.obs for tr in chosen])
     first, inverse = unique_rows(allobs)
     offsets = np.concatenate([[0], np.cumsum([len(tr.obs) for tr in chosen])])
@@ -513,9 +538,33 @@ def agreement_states(
         per_task_groups[tr.task].append(group_of_obs[offsets[j] : offsets[j + 1]])
         per_task_wins[tr.task].append(bool(tr.success))
     search = AgreementSearch(per_task_groups, per_task_wins, task_fsms, n_groups)
-    assign, value = search.run(rng, restarts, views)
+
+    def nearest_group(z: np.ndarray) -> np.ndarray:
+        """int [n]: the group each embedding is labelled with (-1: none)."""
+        s = z @ head_z.T
+        g = s.argmax(axis=1)
+        return np.where(s[np.arange(len(g)), g] >= similarity, g, -1)
+
+    start = None
+    if previous:
+        start, used = [], set()
+        for symbol in search.symbols:
+            obs = previous.get(symbol)
+            mine: list[int] = []
+            if obs is not None and len(obs):
+                for g in nearest_group(np.asarray(embed(np.asarray(obs)), dtype=np.float32)):
+                    if g >= 0 and int(g) not in used:
+                        used.add(int(g))
+                        mine.append(int(g))
+            start.append(tuple(mine))
+    assign, value = search.run(rng, restarts, views, start=start)
+    heads = {
+        symbol: allobs[first[head_rows[list(groups)]]].copy()
+        for symbol, groups in zip(search.symbols, assign, strict=True)
+        if groups
+    }
     if value < min_agreement:
-        return AgreementResult([], value, {})
+        return AgreementResult([], value, {}, heads)
     if orbits is None:
         from gstlo_cli.ground.matching import symbol_orbits
 
@@ -554,4 +603,4 @@ def agreement_states(
                     may_be=frozenset().union(*(orbits.get(x, {x}) for x in names)),
                 )
             )
-    return AgreementResult(states, value, claimed)
+    return AgreementResult(states, value, claimed, heads)

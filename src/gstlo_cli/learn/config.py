@@ -313,6 +313,10 @@ class LearnerConfig(ConfigFile):
     agreement_views: int = 3
     """The most groups of observations (views that ``f_theta`` keeps apart) one symbol may
     take in the search."""
+    agreement_warm: bool = True
+    """Start each agreement search from the map the last one found (its groups' head images,
+    saved in checkpoints; ``learn.agreement``, "Warm start"), before its random starts. Off:
+    every search starts afresh, as before 2026-12-22's eighth session."""
     agreement_min: float = 1.0
     """A map that explains less than this fraction of the trajectories read claims nothing.
     In a deterministic environment the true map explains every one (when each symbol's views

@@ -304,6 +304,8 @@ class Grounder:
         self._agreed_at = -1
         """``env_steps`` of the last agreement search (-1: none yet)."""
         self._next_agree = int(cfg.agreement_every)
+        self._agree_heads: dict[str, np.ndarray] = {}
+        """symbol -> uint8 [n, H, W, C]: the last search's best map, where the next starts."""
         self._rules: tuple[list[Any], list[Any], list[dict[str, Any]]] | None = None
         self._orbits: dict[str, frozenset[str]] | None = None
         self._recent = [deque(maxlen=100) for _ in tasks]
@@ -418,7 +420,9 @@ class Grounder:
             restarts=cfg.agreement_restarts,
             min_agreement=cfg.agreement_min,
             views=cfg.agreement_views,
+            previous=self._agree_heads if cfg.agreement_warm else None,
         )
+        self._agree_heads = result.heads
         self.agreed = [dataclasses.replace(p, obs=p.obs.copy()) for p in result.states]
         self._agreed_at = self.env_steps
         self._event(
@@ -1305,6 +1309,7 @@ class Grounder:
             "agreed": _states_meta(self.agreed),
             "agreed_at": self._agreed_at,
             "next_agree": self._next_agree,
+            "agree_heads": [[symbol, len(obs)] for symbol, obs in self._agree_heads.items()],
             "restarts": self.restarts,
             "wall_seconds": self._wall,
             "log": list(self.log),
@@ -1316,6 +1321,9 @@ class Grounder:
             else torch.zeros((0, *self.obs_shape), dtype=torch.uint8),
             "kept_obs": self._states_obs(self.kept),
             "agreed_obs": self._states_obs(self.agreed),
+            "agree_heads_obs": torch.from_numpy(np.concatenate(list(self._agree_heads.values())))
+            if self._agree_heads
+            else torch.zeros((0, *self.obs_shape), dtype=torch.uint8),
             "pending_obs": [
                 torch.from_numpy(np.stack([c.obs for c in p]))
                 if p
@@ -1407,6 +1415,14 @@ class Grounder:
         # checkpoints written before 2026-12-22 hold no agreement search
         self.agreed = self._states_from(meta.get("agreed", []), state.get("agreed_obs"))
         self._agreed_at = int(meta.get("agreed_at", -1))
+        # checkpoints written before the warm start hold no map
+        heads_obs = state.get("agree_heads_obs")
+        counts = [(symbol, int(n)) for symbol, n in meta.get("agree_heads", [])]
+        bounds = np.cumsum([0, *(n for _, n in counts)])
+        self._agree_heads = {
+            symbol: heads_obs.numpy()[bounds[i] : bounds[i + 1]].copy()
+            for i, (symbol, _) in enumerate(counts)
+        }
         self._next_agree = int(
             meta.get("next_agree", _next_cadence(self.env_steps, self.config.agreement_every))
         )
