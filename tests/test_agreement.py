@@ -123,6 +123,21 @@ def test_maps_with_several_groups_a_symbol_and_steps_in_no_group_score_as_the_mo
         assert search.score(assign, graded=True) >= value - 1e-12
 
 
+def test_a_wrong_first_view_is_replaced_where_growing_alone_cannot():
+    # a;b with two views of a (groups 0 and 1), b (2), a cell that a failure crosses before
+    # b (3) and the corridor (5); a holds the wrong group 3 beside its view 1
+    runs = [[5, 0, 5, 2], [5, 1, 5, 2], [5, 3, 5, 2], [5, 2, 5]]
+    search = AgreementSearch(
+        [[np.array(r) for r in runs]], [[True, True, False, False]], [compile_fsm("a;b")], 6
+    )
+    start = [(3, 1), (2,)]
+    value = search.score(start)
+    assert value == 0.5
+    assert search._grow(start, value, 2) == (start, 0.5)
+    assign, best = search._polish(start, value, 2)
+    assert best == 1.0 and sorted(assign[0]) == [0, 1] and assign[1] == (2,)
+
+
 def test_the_search_claims_the_letters_of_a_sequence_from_the_success_bits():
     letters = {2: "a", 6: "b"}
     trajs, _ = walks("a;b", letters, 200, seed=2)

@@ -40,7 +40,10 @@ The method:
   seeded by the caller, ``restarts`` of them, stopping early at a score of 1 (all explained).
 - **Views.** Where ``f_theta`` keeps several views of one state apart (a Room cell seen with
   and without a key), one group per symbol cannot explain every trajectory; so, after the
-  ascent, a symbol takes one more group while that explains more, up to ``views`` groups.
+  ascent, a symbol takes one more group while that explains more, up to ``views`` groups;
+  then, while the map explains less than everything, each symbol may replace one of its
+  groups, drop one or take one more, whichever explains more (a wrong first view is otherwise
+  never replaced).
 - **Warm start.** A search may first climb from the map the one before it found
   (``previous``: its groups' head images, each now in the group it would be labelled with).
   A map that still explains every trajectory is then found again at once, and its claims are
@@ -386,6 +389,31 @@ class AgreementSearch:
                 break
         return assign, best
 
+    def _polish(self, assign: Map, best: float, views: int) -> tuple[Map, float]:
+        """After ``_grow``, while the map explains less than everything: each symbol in turn
+        takes the best of replacing one of its groups (the rest kept), dropping one, or taking
+        one more (up to ``views``), while that explains more. The ascent moves a symbol's
+        groups all at once and ``_grow`` only adds, so a wrong first view, once a symbol has
+        views, is never replaced otherwise."""
+        for _ in range(8 * len(self.symbols)):
+            if best >= 1.0 - 1e-12:
+                break
+            changed = False
+            for k in range(len(self.symbols)):
+                trials = []
+                for group in assign[k]:
+                    rest = tuple(g for g in assign[k] if g != group)
+                    trials += self._trials(assign, k, rest)[1]
+                if len(assign[k]) < views:
+                    trials += [
+                        t for t in self._trials(assign, k, assign[k])[1] if t[k] != assign[k]
+                    ]
+                assign, best, moved = self._better(assign, best, trials)
+                changed |= moved
+            if not changed:
+                break
+        return assign, best
+
     def other_symbols(self, assign: Map, k: int, group: int, value: float) -> list[int]:
         """The other symbols whose groups ``group`` may join instead of symbol ``k``'s, with
         the rest of ``assign`` fixed, and still score ``value`` (with views, a group's symbol
@@ -455,7 +483,7 @@ class AgreementSearch:
             assign, value = self._sweep_all(assign, graded=False)
             if value > best + 1e-12:
                 best_assign, best = assign, value
-        return self._grow(best_assign, best, views)
+        return self._polish(*self._grow(best_assign, best, views), views)
 
 
 @dataclass
