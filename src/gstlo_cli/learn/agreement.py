@@ -110,6 +110,68 @@ def _with(assign: Map, k: int, groups: tuple[int, ...]) -> Map:
     return out
 
 
+class _MonitorTable:
+    """The monitor of ``tl.monitor`` (one bit per FSM node: "its subgoal has started") as a
+    table of transitions, filled as the trajectories meet them: a state is a set of armed
+    nodes, and a labelled step's effect depends only on that set and the step's symbol. So a
+    step of many trajectories at once is three look-ups instead of a matrix product; a task's
+    reachable sets may be many (126,187 for ``(a;b)&(c;d)&(e;f)&g``), the stored runs meet
+    few of them."""
+
+    def __init__(
+        self, node_col: np.ndarray, edges: np.ndarray, start: int, end: int, depth: np.ndarray,
+        n_sym: int,
+    ) -> None:  # fmt: skip
+        self.has = np.stack([node_col == k for k in range(n_sym)]).reshape(n_sym, len(node_col))
+        self.edges = edges.astype(bool)
+        self.end = int(end)
+        self.depth = depth
+        self.n_sym = int(n_sym)
+        self.index: dict[bytes, int] = {}
+        self.states: list[np.ndarray] = []
+        self.next = np.full((64, max(self.n_sym, 1)), -1, dtype=np.int64)
+        self.done = np.zeros((64, max(self.n_sym, 1)), dtype=bool)
+        self.deep = np.zeros((64, max(self.n_sym, 1)), dtype=np.float64)
+        root = self.edges[start]
+        self.init = np.array(
+            [self._id(root)] + [self._id(root & ~self.has[k]) for k in range(self.n_sym)],
+            dtype=np.int64,
+        )
+        """int [S + 1]: the state before the first event, by the first observation's symbol
+        (index 0: none, ``k + 1``: symbol ``k``)."""
+
+    def _id(self, armed: np.ndarray) -> int:
+        key = armed.tobytes()
+        i = self.index.get(key)
+        if i is None:
+            i = self.index[key] = len(self.states)
+            self.states.append(armed.copy())
+            if i >= len(self.next):
+                extra = len(self.next)
+                self.next = np.concatenate([self.next, np.full_like(self.next[:extra], -1)])
+                self.done = np.concatenate([self.done, np.zeros_like(self.done[:extra])])
+                self.deep = np.concatenate([self.deep, np.zeros_like(self.deep[:extra])])
+        return i
+
+    def step(self, cur: np.ndarray, sym: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """For states ``cur`` and symbols ``sym`` (int [k] each): the next states, whether the
+        task completes at this step, and the deepest node reached (for the graded score)."""
+        nxt = self.next[cur, sym]
+        missing = nxt < 0
+        if missing.any():
+            for pair in np.unique(cur[missing] * self.n_sym + sym[missing]).tolist():
+                c, k = divmod(pair, self.n_sym)
+                armed = self.states[c]
+                reached = self.has[k] & armed
+                pred = (reached[:, None] & self.edges).any(axis=0)
+                j = self._id(armed | (pred & ~self.has[k]))
+                self.next[c, k] = j
+                self.done[c, k] = pred[self.end]
+                self.deep[c, k] = self.depth[reached].max(initial=0.0)
+            nxt = self.next[cur, sym]
+        return nxt, self.done[cur, sym], self.deep[cur, sym]
+
+
 @dataclass
 class _TaskRuns:
     """One task's trajectories as sequences of group changes, for many maps at once."""
@@ -141,6 +203,12 @@ class _TaskRuns:
     depth: np.ndarray
     """float [nodes]: the longest path from ``v0`` to each node."""
     max_depth: float
+    table: _MonitorTable | None = None
+
+    def __post_init__(self) -> None:
+        self.table = _MonitorTable(
+            self.node_col, self.edges, self.start, self.end, self.depth, len(self.columns)
+        )
 
 
 def _compress(groups: np.ndarray, none: int) -> tuple[np.ndarray, np.ndarray]:
@@ -297,32 +365,34 @@ class AgreementSearch:
             width = max(int(count.max(initial=0)), 1)
             starts = np.concatenate([[0], np.cumsum(count)[:-1]])
             pos = np.arange(len(key)) - starts[key]
-            packed = np.full((a * n, width), -1, dtype=np.int64)
-            when = np.zeros((a * n, width), dtype=np.int64)
-            packed[key, pos] = sym
-            when[key, pos] = t
-            # The monitor of ``tl.monitor`` (one bit per node: "its subgoal has started"),
-            # stepped on the rows that still have events: rows sorted by their number of
-            # events, so those at step j are a prefix, and the work is the events' number.
+            # The monitor (``_MonitorTable``), stepped on the rows that still have events:
+            # rows ranked by their number of events, so those with a j-th event are the first
+            # ``active[j]``, and the j-th events of all rows lie side by side, in rank order,
+            # from ``offset[j]`` on; the work is the events' number.
             order = np.argsort(-count, kind="stable")
-            packed, when, first = packed[order], when[order], first[order]
+            rank = np.empty_like(order)
+            rank[order] = np.arange(len(order))
+            first = first[order]
             active = len(order) - np.searchsorted(count[order][::-1], np.arange(width), "right")
-            has0 = (runs.node_col[None, :] == first[:, None]) & (first[:, None] >= 0)
-            armed = runs.edges[runs.start][None, :].astype(bool) & ~has0
+            offset = np.concatenate([[0], np.cumsum(active)])
+            slot = offset[pos] + rank[key]
+            step_sym = np.empty_like(sym)
+            step_sym[slot] = sym
+            step_t = np.empty_like(t)
+            step_t[slot] = t
+            state = runs.table.init[first + 1]
             at = np.full(len(order), -1, dtype=np.int64)
             deep = np.zeros(len(order))
             for j in range(width):
                 k = int(active[j])
                 if k == 0:
                     break
-                has = runs.node_col[None, :] == packed[:k, j, None]
-                reached = has & armed[:k]
+                here = slice(int(offset[j]), int(offset[j + 1]))
+                state[:k], done, reached = runs.table.step(state[:k], step_sym[here])
                 if graded:
-                    deep[:k] = np.maximum(deep[:k], (reached * runs.depth[None, :]).max(axis=1))
-                pred = (reached.astype(np.float32) @ runs.edges) > 0
-                armed[:k] |= pred & ~has
-                done = pred[:, runs.end] & (at[:k] < 0)
-                at[:k][done] = when[:k, j][done]
+                    deep[:k] = np.maximum(deep[:k], reached)
+                done &= at[:k] < 0
+                at[:k][done] = step_t[here][done]
             at[order] = at.copy()
             deep[order] = deep.copy()
             success = np.tile(runs.success, a)
