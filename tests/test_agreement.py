@@ -71,7 +71,7 @@ def cell_of(state) -> int:
     return int(np.argmax(state.obs[0, :, 0]))
 
 
-@pytest.mark.parametrize("formula", ["a;b", "a&b;c", "(a|b);c", "a;b|c;d"])
+@pytest.mark.parametrize("formula", ["a;b", "a&b;c", "(a|b);c", "a;b|c;d", "(a;b)&(c;d)"])
 def test_the_search_scores_a_map_as_the_monitor_of_the_matching_does(formula):
     letters = {1: "a", 6: "b", 3: "c", 5: "d"}
     fsm = compile_fsm(formula)
@@ -94,7 +94,7 @@ def test_the_search_scores_a_map_as_the_monitor_of_the_matching_does(formula):
     assert search.scores([truth, truth])[1] == 1.0
 
 
-@pytest.mark.parametrize("formula", ["a;b", "a&b;c", "(a|b);c", "a;b|c;d"])
+@pytest.mark.parametrize("formula", ["a;b", "a&b;c", "(a|b);c", "a;b|c;d", "(a;b)&(c;d)"])
 def test_maps_with_several_groups_a_symbol_and_steps_in_no_group_score_as_the_monitor(formula):
     """Cells 6 and 7 are in no group (the search's ``n_groups`` stands for none); a symbol
     may hold several groups (views), all read as that symbol."""
