@@ -307,9 +307,11 @@ class LearnerConfig(ConfigFile):
     agreement_trajectories: int = 300
     """The search reads the latest this-many stored successes and as many failures of each
     task."""
-    agreement_restarts: int = 8
+    agreement_restarts: int = 32
     """Starts of the search's coordinate ascent (it stops at the first map that explains every
-    trajectory read)."""
+    trajectory read). 32, not 8: on 24 Room checkpoints searched with the runs' own draws, 8
+    starts found a map that explains everything on 14 and 32 on 17, and the mean accuracy went
+    from 0.87 to 0.93, for 964 s of search in all against 599 s (docs/benchmarks.md)."""
     agreement_views: int = 3
     """The most groups of observations (views that ``f_theta`` keeps apart) one symbol may
     take in the search."""
