@@ -122,7 +122,9 @@ class _MonitorTable:
         self, node_col: np.ndarray, edges: np.ndarray, start: int, end: int, depth: np.ndarray,
         n_sym: int,
     ) -> None:  # fmt: skip
-        self.has = np.stack([node_col == k for k in range(n_sym)]).reshape(n_sym, len(node_col))
+        self.has = np.array([node_col == k for k in range(n_sym)], dtype=bool).reshape(
+            n_sym, len(node_col)
+        )
         self.edges = edges.astype(bool)
         self.end = int(end)
         self.depth = depth
