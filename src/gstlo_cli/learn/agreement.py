@@ -537,10 +537,12 @@ class AgreementSearch:
         start: Sequence[int | tuple[int, ...]] | None = None,
     ) -> tuple[Map, float]:
         """The best map of ``restarts`` starts (module docstring), then grown to up to
-        ``views`` groups a symbol (``_grow``), and its score. ``start``: a map to climb from
-        first (the last search's, ``agreement_states``' ``previous``); the random starts
-        follow with the same draws, and are not made once a map explains everything, so the
-        result scores at least what it would without ``start`` before growing."""
+        ``views`` groups a symbol (``_grow``) and polished (``_polish``), and its score.
+        ``start``: a map to climb from first (the last search's, ``agreement_states``'
+        ``previous``; distinct groups, each below ``n_groups``); the random starts follow with
+        the same draws, and are not made once a map explains everything. So the best map
+        before growing scores at least what it would without ``start``; after growing it may
+        score less (a tie keeps the map from ``start``, which may grow less)."""
         best_assign: Map = [()] * len(self.symbols)
         best = self.score(best_assign)
         if start is not None:
@@ -569,7 +571,8 @@ class AgreementResult:
     """symbol -> indices in ``states`` of the states claimed for it."""
     heads: dict[str, np.ndarray] = field(default_factory=dict)
     """symbol -> uint8 [n, H, W, C]: the head observations of its groups in the best map found
-    (claims or not), for the next search to start from (``previous``)."""
+    (claims or not), for the next search to start from (``previous``); ``previous`` itself
+    when no stored success was read (no search was made)."""
 
 
 def agreement_states(
@@ -593,8 +596,9 @@ def agreement_states(
     ``known``: float32 [K, d] embeddings of the known important states; ``orbits``: symbol ->
     the symbols no run can name apart from it (``symbol_orbits``; computed when not given);
     ``previous``: the ``heads`` of an earlier search. Each head joins the group it would be
-    labelled with now (the nearest head at ``similarity``, by today's ``f_theta``), and that
-    map is the search's first start (``AgreementSearch.run``).
+    labelled with now (the nearest head at ``similarity``, by today's ``f_theta``), unless it
+    is in no group or an earlier symbol (in ``symbols`` order) took that group, and that map
+    is the search's first start (``AgreementSearch.run``).
     """
     chosen: list[Trajectory] = []
     for k in range(len(task_fsms)):

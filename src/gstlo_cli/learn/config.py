@@ -318,7 +318,8 @@ class LearnerConfig(ConfigFile):
     agreement_warm: bool = True
     """Start each agreement search from the map the last one found (its groups' head images,
     saved in checkpoints; ``learn.agreement``, "Warm start"), before its random starts. Off:
-    every search starts afresh, as before 2026-12-22's eighth session."""
+    every search starts afresh, as before 2026-12-22's eighth session. A run directory saved
+    before then reads it as on when resumed (its config lacks the key)."""
     agreement_min: float = 1.0
     """A map that explains less than this fraction of the trajectories read claims nothing.
     In a deterministic environment the true map explains every one (when each symbol's views
