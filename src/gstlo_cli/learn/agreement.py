@@ -415,6 +415,10 @@ class AgreementSearch:
         trials = [_with(assign, k, (*rest, g) if g >= 0 else rest) for g in groups]
         return groups, trials
 
+    def _additions(self, assign: Map, k: int) -> list[Map]:
+        """The maps in which symbol ``k`` takes one more group beside its own (one-to-one)."""
+        return self._trials(assign, k, assign[k])[1][1:]  # the first, -1, adds none
+
     def _better(
         self, assign: Map, best: float, trials: list[Map], graded: bool = False
     ) -> tuple[Map, float, bool]:
@@ -449,13 +453,7 @@ class AgreementSearch:
             for k in range(len(self.symbols)):
                 if not assign[k] or len(assign[k]) >= views:
                     continue
-                taken = _taken(assign, k) | set(assign[k])
-                trials = [
-                    _with(assign, k, (*assign[k], g))
-                    for g in range(self.n_groups)
-                    if g not in taken
-                ]
-                assign, best, moved = self._better(assign, best, trials)
+                assign, best, moved = self._better(assign, best, self._additions(assign, k))
                 changed |= moved
             if not changed:
                 break
@@ -477,9 +475,7 @@ class AgreementSearch:
                     rest = tuple(g for g in assign[k] if g != group)
                     trials += self._trials(assign, k, rest)[1]
                 if len(assign[k]) < views:
-                    trials += [
-                        t for t in self._trials(assign, k, assign[k])[1] if t[k] != assign[k]
-                    ]
+                    trials += self._additions(assign, k)
                 assign, best, moved = self._better(assign, best, trials)
                 changed |= moved
             if not changed:
@@ -629,12 +625,16 @@ def agreement_states(
     head_rows = order[np.asarray(heads, dtype=np.int64)]
     head_z = z_unique[head_rows]
     n_groups = len(heads)
-    sims = z_unique @ head_z.T
-    nearest = sims.argmax(axis=1)
-    group_of_unique = np.where(
-        sims[np.arange(len(nearest)), nearest] >= similarity, nearest, n_groups
-    )
-    group_of_obs = group_of_unique[inverse]
+
+    def nearest_group(z: np.ndarray) -> np.ndarray:
+        """int [n]: the group each embedding is labelled with (-1: none): the group whose head
+        is most similar, when at least ``similarity``."""
+        s = z @ head_z.T
+        g = s.argmax(axis=1)
+        return np.where(s[np.arange(len(g)), g] >= similarity, g, -1)
+
+    group_of_unique = nearest_group(z_unique)
+    group_of_obs = np.where(group_of_unique >= 0, group_of_unique, n_groups)[inverse]
 
     per_task_groups: list[list[np.ndarray]] = [[] for _ in task_fsms]
     per_task_wins: list[list[bool]] = [[] for _ in task_fsms]
@@ -642,13 +642,6 @@ def agreement_states(
         per_task_groups[tr.task].append(group_of_obs[offsets[j] : offsets[j + 1]])
         per_task_wins[tr.task].append(bool(tr.success))
     search = AgreementSearch(per_task_groups, per_task_wins, task_fsms, n_groups)
-
-    def nearest_group(z: np.ndarray) -> np.ndarray:
-        """int [n]: the group each embedding is labelled with (-1: none)."""
-        s = z @ head_z.T
-        g = s.argmax(axis=1)
-        return np.where(s[np.arange(len(g)), g] >= similarity, g, -1)
-
     start = None
     if previous:
         start, used = [], set()

@@ -1316,20 +1316,13 @@ class Grounder:
         }
         return {
             "meta": meta,
-            "si_obs": torch.from_numpy(np.stack([s.obs for s in self.S_I]))
-            if self.S_I
-            else torch.zeros((0, *self.obs_shape), dtype=torch.uint8),
-            "kept_obs": self._states_obs(self.kept),
-            "agreed_obs": self._states_obs(self.agreed),
-            "agree_heads_obs": torch.from_numpy(np.concatenate(list(self._agree_heads.values())))
-            if self._agree_heads
-            else torch.zeros((0, *self.obs_shape), dtype=torch.uint8),
-            "pending_obs": [
-                torch.from_numpy(np.stack([c.obs for c in p]))
-                if p
-                else torch.zeros((0, *self.obs_shape), dtype=torch.uint8)
-                for p in self._pending
-            ],
+            "si_obs": self._obs_tensor([s.obs for s in self.S_I]),
+            "kept_obs": self._obs_tensor([p.obs for p in self.kept]),
+            "agreed_obs": self._obs_tensor([p.obs for p in self.agreed]),
+            "agree_heads_obs": self._obs_tensor(
+                [o for obs in self._agree_heads.values() for o in obs]
+            ),
+            "pending_obs": [self._obs_tensor([c.obs for c in p]) for p in self._pending],
             "representation": self.representation.state_dict(),
             "ff": self.ff.state_dict(),
             "importance": [imp.state_dict() for imp in self.importance],
@@ -1349,14 +1342,14 @@ class Grounder:
             "torch_rng": torch.get_rng_state(),
         }
 
-    def _states_obs(self, states: list[Any]) -> torch.Tensor:
-        """uint8 [N, H, W, C]: the observations of proven or agreement states, for a checkpoint."""
-        if not states:
+    def _obs_tensor(self, obs: list[np.ndarray]) -> torch.Tensor:
+        """uint8 [N, H, W, C]: observations stacked for a checkpoint (N may be 0)."""
+        if not obs:
             return torch.zeros((0, *self.obs_shape), dtype=torch.uint8)
-        return torch.from_numpy(np.stack([p.obs for p in states]))
+        return torch.from_numpy(np.stack(obs))
 
     def _states_from(self, meta: list[dict[str, Any]], obs: torch.Tensor | None) -> list[Any]:
-        """Proven or agreement states from ``_states_meta`` and ``_states_obs`` (embeddings are
+        """Proven or agreement states from ``_states_meta`` and ``_obs_tensor`` (embeddings are
         made again when they are read, with the ``f_theta`` of then)."""
         from gstlo_cli.learn.proven import ProvenState
 
