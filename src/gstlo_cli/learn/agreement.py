@@ -77,7 +77,7 @@ from dataclasses import dataclass, field
 import networkx as nx
 import numpy as np
 
-from gstlo_cli.learn.buffers import Trajectory
+from gstlo_cli.learn.buffers import Trajectory, ending_key
 from gstlo_cli.learn.proven import ProvenState, _group, is_known
 from gstlo_cli.learn.representation import unique_rows
 from gstlo_cli.tl.fsm import symbols_of
@@ -571,6 +571,24 @@ class AgreementResult:
     when no stored success was read (no search was made)."""
 
 
+def _by_ending(successes: list[Trajectory], n: int) -> list[Trajectory]:
+    """Up to ``n`` of ``successes`` (oldest first) taken in turn from each ending
+    (``buffers.ending_key``: the image in which the task completed), the latest of each first,
+    then the next latest of each, and so on; the endings whose latest success is latest go
+    first in each turn. Returned oldest first. So each way of completing a task that the stored
+    successes show is read, however rare."""
+    classes: dict[tuple[int, bytes], list[Trajectory]] = {}
+    for tr in reversed(successes):
+        classes.setdefault(ending_key(tr), []).append(tr)
+    queues = list(classes.values())
+    out: list[Trajectory] = []
+    for turn in range(max((len(q) for q in queues), default=0)):
+        out += [q[turn] for q in queues if turn < len(q)][: n - len(out)]
+        if len(out) >= n:
+            break
+    return sorted(out, key=lambda tr: tr.episode_id)
+
+
 def agreement_states(
     trajectories: Sequence[Trajectory],
     task_fsms: Sequence[nx.DiGraph],
@@ -585,8 +603,10 @@ def agreement_states(
     min_agreement: float = DEFAULT_MIN_AGREEMENT,
     views: int = DEFAULT_VIEWS,
     previous: Mapping[str, np.ndarray] | None = None,
+    by_ending: bool = False,
 ) -> AgreementResult:
-    """The agreement states of the stored ``trajectories`` (module docstring).
+    """The agreement states of the stored ``trajectories`` (module docstring; a trajectory
+    given twice, by ``episode_id``, is read once).
 
     ``embed``: observations uint8 [N, H, W, C] -> unit rows float32 [N, d] (``f_theta``);
     ``known``: float32 [K, d] embeddings of the known important states; ``orbits``: symbol ->
@@ -594,20 +614,19 @@ def agreement_states(
     ``previous``: the ``heads`` of an earlier search. Each head joins the group it would be
     labelled with now (the nearest head at ``similarity``, by today's ``f_theta``), unless it
     is in no group or an earlier symbol (in ``symbols`` order) took that group, and that map
-    is the search's first start (``AgreementSearch.run``).
+    is the search's first start (``AgreementSearch.run``). ``by_ending``: each task's
+    successes are read by how they end (``_by_ending``), not only the latest.
     """
+    n = max(1, int(per_task))
+    unique = {tr.episode_id: tr for tr in trajectories if len(tr.obs)}
     chosen: list[Trajectory] = []
     for k in range(len(task_fsms)):
         for success in (True, False):
             mine = sorted(
-                (
-                    tr
-                    for tr in trajectories
-                    if tr.task == k and tr.success == success and len(tr.obs)
-                ),
+                (tr for tr in unique.values() if tr.task == k and tr.success == success),
                 key=lambda tr: tr.episode_id,
             )
-            chosen += mine[-max(1, int(per_task)) :]
+            chosen += _by_ending(mine, n) if success and by_ending else mine[-n:]
     wins = [tr for tr in chosen if tr.success]
     if not wins:
         return AgreementResult([], 0.0, {}, dict(previous or {}))

@@ -17,6 +17,7 @@ caller-supplied ``numpy.random.Generator`` so runs are reproducible.
 
 from __future__ import annotations
 
+import hashlib
 from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -175,29 +176,7 @@ class TrajectoryBuffer:
         A checkpoint of a 1 M-step Letter run holds some 11,000 trajectories; saved as one
         dict of small arrays each, ``torch.save`` took 3.1 s of its 200 MB (every 50 k steps).
         """
-        items = list(self._items)
-        head = {
-            "format": PACKED,
-            "capacity_states": self.capacity_states,
-            "n_added": self.n_added,
-            "n": len(items),
-        }
-        if not items:
-            return head
-        return {
-            **head,
-            "lengths": np.array([len(t) for t in items], dtype=np.int64),
-            "obs": np.concatenate([t.obs for t in items]),
-            "actions": np.concatenate([t.actions for t in items]).astype(np.int64),
-            "success": np.array([t.success for t in items], dtype=bool),
-            "task": np.array([t.task for t in items], dtype=np.int64),
-            "node": [str(t.node) for t in items],
-            "cond_index": np.array([t.cond_index for t in items], dtype=np.int64),
-            "episode_id": np.array([t.episode_id for t in items], dtype=np.int64),
-            "stage_lengths": np.array([len(t.stage_indices) for t in items], dtype=np.int64),
-            "stage_indices": np.concatenate([t.stage_indices for t in items]).astype(np.int64),
-            "novel": np.array([t.novel for t in items], dtype=bool),
-        }
+        return _pack(list(self._items), self.capacity_states, self.n_added)
 
     def load_state_dict(self, state: dict) -> None:
         """Restore ``state_dict``'s output, or the list of ``Trajectory.to_dict`` of
@@ -213,8 +192,122 @@ class TrajectoryBuffer:
         self._n_states = sum(len(t) for t in self._items)
 
 
+def _pack(items: list[Trajectory], capacity_states: int, n_added: int) -> dict:
+    """Trajectories as a few flat arrays (``PACKED``)."""
+    head = {
+        "format": PACKED,
+        "capacity_states": int(capacity_states),
+        "n_added": int(n_added),
+        "n": len(items),
+    }
+    if not items:
+        return head
+    return {
+        **head,
+        "lengths": np.array([len(t) for t in items], dtype=np.int64),
+        "obs": np.concatenate([t.obs for t in items]),
+        "actions": np.concatenate([t.actions for t in items]).astype(np.int64),
+        "success": np.array([t.success for t in items], dtype=bool),
+        "task": np.array([t.task for t in items], dtype=np.int64),
+        "node": [str(t.node) for t in items],
+        "cond_index": np.array([t.cond_index for t in items], dtype=np.int64),
+        "episode_id": np.array([t.episode_id for t in items], dtype=np.int64),
+        "stage_lengths": np.array([len(t.stage_indices) for t in items], dtype=np.int64),
+        "stage_indices": np.concatenate([t.stage_indices for t in items]).astype(np.int64),
+        "novel": np.array([t.novel for t in items], dtype=bool),
+    }
+
+
 PACKED = "packed/1"
 """``TrajectoryBuffer.state_dict``'s layout."""
+
+
+def ending_key(traj: Trajectory) -> tuple[int, bytes]:
+    """How a trajectory ends, as the learner may see it: its task and the exact bytes of its
+    last observation (a digest of them): the image in which the task completed, for a
+    success."""
+    return int(traj.task), hashlib.blake2b(traj.obs[-1].tobytes(), digest_size=16).digest()
+
+
+class EndingReserve:
+    """Successes kept by how they end, for the agreement search (``learn.agreement``); not in
+    the paper, and the learner never reads it.
+
+    Why (docs/benchmarks.md): ``B_P`` is a FIFO, so the successes of a rarely taken branch
+    leave it. In Room's ``b&a|(d;e;c)`` the successes by ``d;e;c`` came while ``v0`` was
+    reopened, and by 2 M steps none of the 4,181 stored successes ended on ``c``: no search over
+    the stored trajectories could place ``d`` and ``e``.
+
+    The reserve holds successes up to ``capacity_states`` observations. Each belongs to the
+    class of its ``ending_key`` (its task and its last image, in which the task completed);
+    when over capacity, the oldest success of the largest class goes (ties: the class whose
+    oldest is oldest). So a way of completing a task that was taken a few times stays as long
+    as any class is larger, and where every ending is its own (images that never repeat) the
+    reserve is a FIFO.
+    """
+
+    def __init__(self, capacity_states: int) -> None:
+        if capacity_states < 1:
+            raise ValueError(f"EndingReserve: capacity_states must be >= 1, got {capacity_states}")
+        self.capacity_states = int(capacity_states)
+        self._classes: dict[tuple[int, bytes], deque[Trajectory]] = {}
+        self._n_states = 0
+        self.n_added = 0
+
+    def __len__(self) -> int:
+        return sum(len(q) for q in self._classes.values())
+
+    def __iter__(self) -> Iterator[Trajectory]:
+        """Every success held, oldest first."""
+        return iter(sorted((t for q in self._classes.values() for t in q), key=_episode))
+
+    @property
+    def n_states(self) -> int:
+        """Observations held."""
+        return self._n_states
+
+    @property
+    def n_classes(self) -> int:
+        return len(self._classes)
+
+    def add(self, traj: Trajectory) -> None:
+        """Keep the success ``traj``; over capacity, drop the oldest of the largest class (never
+        ``traj`` itself while anything else is held)."""
+        if not traj.success:
+            raise ValueError("EndingReserve.add: only successes are kept")
+        self._classes.setdefault(ending_key(traj), deque()).append(traj)
+        self._n_states += len(traj)
+        self.n_added += 1
+        while self._n_states > self.capacity_states:
+            key = max(
+                (k for k, q in self._classes.items() if q[0] is not traj),
+                key=lambda k: (len(self._classes[k]), -self._classes[k][0].episode_id),
+                default=None,
+            )
+            if key is None:  # traj is all that is held
+                break
+            queue = self._classes[key]
+            self._n_states -= len(queue.popleft())
+            if not queue:
+                del self._classes[key]
+
+    def state_dict(self) -> dict:
+        """``TrajectoryBuffer.state_dict``'s packed layout, oldest first."""
+        return _pack(list(self), self.capacity_states, self.n_added)
+
+    def load_state_dict(self, state: dict) -> None:
+        if state.get("format") != PACKED:
+            raise ValueError(f"EndingReserve: unknown state format {state.get('format')!r}")
+        self.capacity_states = int(state["capacity_states"])
+        self.n_added = int(state["n_added"])
+        self._classes = {}
+        for traj in _unpack(state):
+            self._classes.setdefault(ending_key(traj), deque()).append(traj)
+        self._n_states = sum(len(t) for q in self._classes.values() for t in q)
+
+
+def _episode(traj: Trajectory) -> int:
+    return traj.episode_id
 
 
 def _unpack(state: dict) -> list[Trajectory]:

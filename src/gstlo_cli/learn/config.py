@@ -320,6 +320,18 @@ class LearnerConfig(ConfigFile):
     saved in checkpoints; ``learn.agreement``, "Warm start"), before its random starts. Off:
     every search starts afresh, as before 2026-12-22's eighth session. A run directory saved
     before then reads it as on when resumed (its config lacks the key)."""
+    agreement_by_ending: bool = True
+    """Keep the successes by how they end, beside ``B_P``, and read them so
+    (``buffers.EndingReserve``, ``agreement._by_ending``; not in the paper): each task's
+    successes are read in turns over the images they end on, the latest of each first, so a
+    way of completing a task that was taken a few times is read after ``B_P`` has dropped it.
+    For the agreement search only; the learner never reads the reserve. Off: the latest
+    ``agreement_trajectories`` successes of ``B_P``, as before 2026-12-23."""
+    agreement_reserve_states: int = 60_000
+    """Observations the reserve of successes (``agreement_by_ending``) holds at most."""
+    agreement_reserve_mib: float | None = 256.0
+    """Memory the reserve may take at most, in MiB of observations (None: no limit); 256 MiB
+    are about 3,400 of MiniHack's 160 x 160 x 3 images."""
     agreement_min: float = 1.0
     """A map that explains less than this fraction of the trajectories read claims nothing.
     In a deterministic environment the true map explains every one (when each symbol's views
@@ -431,6 +443,9 @@ class LearnerConfig(ConfigFile):
             ],
         )
         _unit_interval(self, "", ["agreement_min"])
+        _positive(self, "", ["agreement_reserve_states"])
+        if self.agreement_reserve_mib is not None and not self.agreement_reserve_mib > 0:
+            raise ConfigError("agreement_reserve_mib", "must be > 0 or none")
         if self.node_turn_steps < 0:
             raise ConfigError("node_turn_steps", "must be >= 0 (0 turns it off)")
         if self.restart_unmatched < 0:

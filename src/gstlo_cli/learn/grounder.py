@@ -106,6 +106,7 @@ import numpy as np
 import torch
 
 from gstlo_cli.learn.buffers import (
+    EndingReserve,
     Trajectory,
     TrajectoryBuffer,
     capacity_for,
@@ -288,6 +289,13 @@ class Grounder:
         )
         self.positive = TrajectoryBuffer(capacity)
         self.negative = TrajectoryBuffer(capacity)
+        self.reserve = EndingReserve(
+            capacity_for(
+                cfg.agreement_reserve_states, cfg.agreement_reserve_mib, tuple(self.obs_shape)
+            )
+        )
+        """Successes kept by how they end, for the agreement search only
+        (``config.agreement_by_ending``); the learner never reads it."""
         self.S_I: list[ImportantState] = []
         self._si_emb = np.zeros((0, self.representation.dim), dtype=np.float32)
         self.env_steps = 0
@@ -408,7 +416,7 @@ class Grounder:
         known = self._proven_and_kept()
         known_z = np.concatenate([self._si_emb, *(p.embedding[None] for p in known)])
         result = agreement_states(
-            [*self.positive, *self.negative],
+            [*self.positive, *self.negative, *self.reserve],
             self.task_fsms,
             self.representation.embed,
             cfg.similarity,
@@ -421,6 +429,7 @@ class Grounder:
             min_agreement=cfg.agreement_min,
             views=cfg.agreement_views,
             previous=self._agree_heads if cfg.agreement_warm else None,
+            by_ending=cfg.agreement_by_ending,
         )
         self._agree_heads = result.heads
         self.agreed = [dataclasses.replace(p, obs=p.obs.copy()) for p in result.states]
@@ -872,6 +881,8 @@ class Grounder:
             novel=reopened and cond >= 0 and not bool(run.touched[i]),
         )
         (self.positive if success else self.negative).add(traj)
+        if success and self.config.agreement_states and self.config.agreement_by_ending:
+            self.reserve.add(traj)
         self.episodes += 1
         self._since_round += 1
         self._recent[k].append(success)
@@ -1339,6 +1350,7 @@ class Grounder:
             ).reshape(-1, 3),
             "positive": tensor_tree(self.positive.state_dict()),
             "negative": tensor_tree(self.negative.state_dict()),
+            "reserve": tensor_tree(self.reserve.state_dict()),
             "torch_rng": torch.get_rng_state(),
         }
 
@@ -1434,6 +1446,9 @@ class Grounder:
             self._landings[pair] = self._landings.get(pair, 0) | 1 << int(j)
         self.positive.load_state_dict(array_tree(state["positive"]))
         self.negative.load_state_dict(array_tree(state["negative"]))
+        # checkpoints written before 2026-12-23 keep no reserve
+        if "reserve" in state:
+            self.reserve.load_state_dict(array_tree(state["reserve"]))
         torch.set_rng_state(state["torch_rng"])
         self._si_emb = np.zeros((0, self.representation.dim), dtype=np.float32)
         self._refresh_si()
