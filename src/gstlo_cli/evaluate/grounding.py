@@ -126,12 +126,14 @@ class Session:
 
     def save_checkpoint(self) -> None:
         g = self.grounder
-        # Episodes the learner may still turn into important states: its buffers and the
-        # candidates it holds pending (their provenance must stay judgeable after a resume).
+        # Episodes the learner may still turn into important states: its buffers (the reserve
+        # of successes the agreement search reads too) and the candidates it holds pending
+        # (their provenance must stay judgeable after a resume).
         pending = [s.episode_id for task in getattr(g, "_pending", []) for s in task]
         pending += [p.episode_id for p in getattr(g, "kept", [])]  # kept proven states
         pending += [p.episode_id for p in getattr(g, "agreed", [])]  # agreement states
-        self.recorder.keep_only([*(tr.episode_id for tr in (*g.positive, *g.negative)), *pending])
+        stored = (*g.positive, *g.negative, *getattr(g, "reserve", ()))
+        self.recorder.keep_only([*(tr.episode_id for tr in stored), *pending])
         state = {
             "format": RUN_FORMAT,
             "grounder": g.state_dict(),
