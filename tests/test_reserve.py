@@ -147,3 +147,52 @@ def test_a_branch_whose_successes_are_old_is_placed_only_when_read_by_ending():
     latest = claims()
     assert "d" not in latest and "c" not in latest
     assert claims(by_ending=True) == {"b": {1}, "d": {4}, "c": {6}}
+
+
+FAST = (
+    'exploration = "random"\nmetrics_every = 500\n'
+    "[representation]\nwarmup_steps = 10\nbatch_size = 32\n"
+    "[importance]\nsteps_per_round = 5\nmax_trajectories = 16\n"
+    "[ff]\nupdates_per_round = 2\nbatch_size = 64\n"
+)
+
+
+def test_a_run_keeps_its_reserve_and_the_truth_of_its_episodes_through_a_checkpoint(tmp_path):
+    """A real tiny run: every success goes to the reserve; after ``B_P`` drops them all, a
+    checkpoint still holds the reserve and the evaluator's truth of its episodes (where an
+    agreement state taken from them is judged); with ``agreement_by_ending`` off it holds
+    none."""
+    from gstlo_cli.evaluate.grounding import GroundJob, _make_session, run_session, start_run
+    from gstlo_cli.learn.config import LearnerConfig
+
+    job = GroundJob(
+        env="letter",
+        env_options={"size": 5, "letters": 2, "max_steps": 30},
+        tasks=["a|b"],
+        seed=3,
+        steps=1200,
+        num_envs=4,
+        checkpoint_every=600,
+    )
+    config = LearnerConfig.from_toml("agreement_reserve_states = 200\n" + FAST)
+    session = start_run(job, config, tmp_path / "run")
+    run_session(session)
+    g = session.grounder
+    held = [(t.episode_id, len(t)) for t in g.reserve]
+    assert held and g.reserve.n_states <= 200
+    assert g.reserve.n_added == g.positive.n_added
+    g.positive = TrajectoryBuffer(1)  # every success gone from B_P
+    session.save_checkpoint()
+    again = _make_session(job, config, tmp_path / "run")
+    again.load_checkpoint()
+    assert [(t.episode_id, len(t)) for t in again.grounder.reserve] == held
+    for episode, n in held:  # each success ends on a letter, by the evaluator's record
+        assert again.recorder.labels_at(episode, n - 1) & {"a", "b"}
+    session.close()
+    again.close()
+
+    off = LearnerConfig.from_toml("agreement_by_ending = false\n" + FAST)
+    session = start_run(job, off, tmp_path / "off")
+    run_session(session)
+    assert session.grounder.positive.n_added and not len(session.grounder.reserve)
+    session.close()
