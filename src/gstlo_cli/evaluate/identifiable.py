@@ -11,10 +11,10 @@ Room's layout 0 shows how thin the line can be. ``d`` of ``b&a|(d;e;c)`` is the 
 of the green lock, the only way into ``e``'s room from the top rooms, so a walk from the top
 rooms that reaches ``e`` has passed, before it, the green key's cell, the doorway between the
 top rooms and its two sides, ``d``, the lock and the cell below it. From such starts alone
-``d`` could move to any of those six cells (``tests/test_identifiable.py``). It is singled out only by walks that
-start on a side of the doorway (a symbol held at a walk's first state cannot be its first
-subgoal, paper III-B) or in ``e``'s room, which the stored runs of a trained policy hardly ever
-are (docs/benchmarks.md).
+``d`` could move to any of those six cells (``tests/test_identifiable.py``). It is singled
+out only by walks that start on a side of the doorway (a symbol held at a walk's first state
+cannot be its first subgoal, paper III-B) or in ``e``'s room, which the stored runs of a
+trained policy hardly ever are (docs/benchmarks.md).
 
 The check is a breadth-first search over (map state, the task monitor under the true labels,
 the monitor under the moved labels), the monitor being ``learn.agreement``'s transition table
