@@ -14,43 +14,19 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
+from corridor import CELLS, REP, image, walk_cells
 from gstlo_cli.cli.app import app
 from gstlo_cli.evaluate.rundir import read_jsonl
 from gstlo_cli.ground.matching import trajectory_agreement
 from gstlo_cli.learn.agreement import AgreementSearch, agreement_states
 from gstlo_cli.learn.buffers import Trajectory
-from gstlo_cli.learn.representation import Representation, RepresentationConfig
 from gstlo_cli.tl import compile_fsm
-from gstlo_cli.tl.monitor import Monitor
-
-CELLS = 8
-SHAPE = (1, CELLS, 3)
-REP = Representation(SHAPE, RepresentationConfig(kind="pixels"))
-
-
-def image(cell: int) -> np.ndarray:
-    img = np.full(SHAPE, 20, dtype=np.uint8)
-    img[0, cell] = 220
-    return img
 
 
 def walks(formula: str, letters: dict[int, str], n: int, seed: int, steps: int = 40):
-    """Random walks on the corridor, each ending where the task completes or at ``steps``;
-    the success bit by the task's own monitor over the true labels."""
-    rng = np.random.default_rng(seed)
-    monitor = Monitor(compile_fsm(formula))
+    """Random walks on the corridor (``corridor.walk_cells``) as trajectories, and their cells."""
     out, cells_of = [], []
-    for episode in range(n):
-        cell = int(rng.choice([c for c in range(CELLS) if c not in letters]))
-        cells = [cell]
-        monitor.reset([letters[cell]] if cell in letters else [])
-        success = False
-        for _ in range(steps - 1):
-            cell = int(np.clip(cell + rng.choice([-1, 1]), 0, CELLS - 1))
-            cells.append(cell)
-            if monitor.step([letters[cell]] if cell in letters else []):
-                success = True
-                break
+    for episode, (cells, success) in enumerate(walk_cells(formula, letters, n, seed, steps)):
         obs = np.stack([image(c) for c in cells])
         out.append(
             Trajectory(

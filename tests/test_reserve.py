@@ -10,21 +10,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from corridor import CELLS, REP, image, walk_cells
 from gstlo_cli.learn.agreement import _by_ending, agreement_states
 from gstlo_cli.learn.buffers import EndingReserve, Trajectory, TrajectoryBuffer, ending_key
-from gstlo_cli.learn.representation import Representation, RepresentationConfig
 from gstlo_cli.tl import compile_fsm
-from gstlo_cli.tl.monitor import Monitor
-
-CELLS = 8
-SHAPE = (1, CELLS, 3)
-REP = Representation(SHAPE, RepresentationConfig(kind="pixels"))
-
-
-def image(cell: int) -> np.ndarray:
-    img = np.full(SHAPE, 20, dtype=np.uint8)
-    img[0, cell] = 220
-    return img
 
 
 def path(cells: list[int], episode: int, success: bool = True, task: int = 0) -> Trajectory:
@@ -97,32 +86,13 @@ def test_reading_by_ending_takes_each_ending_in_turn_latest_first():
     assert len(_by_ending(trajs, 100)) == len(trajs)
 
 
-def _walks(formula: str, letters: dict[int, str], n: int, seed: int, steps: int = 30):
-    rng = np.random.default_rng(seed)
-    monitor = Monitor(compile_fsm(formula))
-    out = []
-    for _ in range(n):
-        cell = int(rng.choice([c for c in range(CELLS) if c not in letters]))
-        cells = [cell]
-        monitor.reset([letters[cell]] if cell in letters else [])
-        success = False
-        for _ in range(steps - 1):
-            cell = int(np.clip(cell + rng.choice([-1, 1]), 0, CELLS - 1))
-            cells.append(cell)
-            if monitor.step([letters[cell]] if cell in letters else []):
-                success = True
-                break
-        out.append((cells, success))
-    return out
-
-
 def test_a_branch_whose_successes_are_old_is_placed_only_when_read_by_ending():
     """``b|(d;c)``: the successes by ``d;c`` are all older than the latest 40 successes, which end
     on ``b``. Read latest first, nothing places ``d`` and ``c``; read by ending, the search
     claims both, and ``b``."""
     formula = "b|(d;c)"
     letters = {1: "b", 4: "d", 6: "c"}
-    walks = _walks(formula, letters, 900, seed=3, steps=10)
+    walks = walk_cells(formula, letters, 900, seed=3, steps=10)
     by_c = [w for w in walks if w[1] and w[0][-1] == 6]
     by_b = [w for w in walks if w[1] and w[0][-1] == 1]
     fails = [w for w in walks if not w[1]]
