@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from gstlo_cli.learn.buffers import Trajectory
 from gstlo_cli.learn.representation import Representation, RepresentationConfig
 from gstlo_cli.tl import compile_fsm
 from gstlo_cli.tl.monitor import Monitor
@@ -19,6 +20,19 @@ def image(cell: int) -> np.ndarray:
     img = np.full(SHAPE, 20, dtype=np.uint8)
     img[0, cell] = 220
     return img
+
+
+def path(cells: list[int], episode: int, success: bool = True, task: int = 0) -> Trajectory:
+    """The trajectory that visits ``cells`` (its images; the actions are not read)."""
+    return Trajectory(
+        obs=np.stack([image(c) for c in cells]),
+        actions=np.zeros(len(cells) - 1, dtype=np.int64),
+        success=success,
+        task=task,
+        node="v0",
+        cond_index=0,
+        episode_id=episode,
+    )
 
 
 def walk_cells(

@@ -14,7 +14,7 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from corridor import CELLS, REP, image, walk_cells
+from corridor import CELLS, REP, image, path, walk_cells
 from gstlo_cli.cli.app import app
 from gstlo_cli.evaluate.rundir import read_jsonl
 from gstlo_cli.ground.matching import trajectory_agreement
@@ -27,18 +27,7 @@ def walks(formula: str, letters: dict[int, str], n: int, seed: int, steps: int =
     """Random walks on the corridor (``corridor.walk_cells``) as trajectories, and their cells."""
     out, cells_of = [], []
     for episode, (cells, success) in enumerate(walk_cells(formula, letters, n, seed, steps)):
-        obs = np.stack([image(c) for c in cells])
-        out.append(
-            Trajectory(
-                obs=obs,
-                actions=np.zeros(len(cells) - 1, dtype=np.int64),
-                success=success,
-                task=0,
-                node="v0",
-                cond_index=0,
-                episode_id=episode,
-            )
-        )
+        out.append(path(cells, episode, success))
         cells_of.append(cells)
     return out, cells_of
 

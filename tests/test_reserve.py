@@ -1,7 +1,7 @@
 """The reserve of successes kept by how they end (``buffers.EndingReserve``) and the agreement
 search that reads them so (``agreement_states(by_ending=True)``).
 
-The hand-made world is the corridor of ``test_agreement``: 8 cells seen as an image with the
+The hand-made world is the corridor of ``tests/corridor.py``: 8 cells seen as an image with the
 agent's cell lit, letters on some cells, success bits from the real task monitor.
 """
 
@@ -10,22 +10,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from corridor import CELLS, REP, image, walk_cells
+from corridor import CELLS, REP, path, walk_cells
 from gstlo_cli.learn.agreement import _by_ending, agreement_states
-from gstlo_cli.learn.buffers import EndingReserve, Trajectory, TrajectoryBuffer, ending_key
+from gstlo_cli.learn.buffers import EndingReserve, TrajectoryBuffer, ending_key
 from gstlo_cli.tl import compile_fsm
-
-
-def path(cells: list[int], episode: int, success: bool = True, task: int = 0) -> Trajectory:
-    return Trajectory(
-        obs=np.stack([image(c) for c in cells]),
-        actions=np.zeros(len(cells) - 1, dtype=np.int64),
-        success=success,
-        task=task,
-        node="v0",
-        cond_index=0,
-        episode_id=episode,
-    )
 
 
 def test_a_rare_ending_stays_in_the_reserve_after_a_fifo_of_the_same_size_drops_it():
