@@ -63,6 +63,18 @@ The method:
   its symbols). Groups at ``similarity`` of a known state (``S_I``, proven states) are not
   claimed again.
 
+- **Ties settled on everything stored** (``settle``; 2026-12-24, twelfth session). The search
+  reads a sample (per task, ``per_task`` successes and as many failures), so a group that ties
+  with others on that sample may be the only one that explains every stored trajectory. When
+  the best map explains every trajectory read and every trajectory stored too, each group
+  that ties is tried once more against everything stored, with each of the groups (or none)
+  it tied with in its place and the rest of the map fixed; if it alone still explains all of
+  them, it is claimed as well. The map, its heads (the next search's warm start) and every
+  claim made without this are unchanged: this only adds claims, on more of the same
+  evidence. Why (docs/benchmarks.md, "Ties settled on everything stored"): in Room's
+  ``b&a|(d;e;c)`` with seeds 1 and 2, the stored trajectories that tell ``e``'s cell from the
+  cells beside it were in ``B_P`` (1 and 3 of them), but not among the 300 successes read.
+
 Decisions: at most ``views`` groups per symbol; the search is local, so it may miss the best
 map (restarts); it runs on a cadence of the learner's own (``LearnerConfig.agreement_every``),
 whose result checkpoints save, and when a run is evaluated at its end, which a resumed run
@@ -87,6 +99,8 @@ DEFAULT_PER_TASK = 300
 DEFAULT_RESTARTS = 32
 DEFAULT_MIN_AGREEMENT = 1.0
 DEFAULT_VIEWS = 3
+_SETTLE_SLICE = 256
+"""Stored trajectories embedded at once when ties are settled on everything stored."""
 _CHUNK = 24
 """Maps scored in one batched monitor run (memory: chunk x trajectories x labelled events)."""
 
@@ -569,6 +583,9 @@ class AgreementResult:
     """symbol -> uint8 [n, H, W, C]: the head observations of its groups in the best map found
     (claims or not), for the next search to start from (``previous``); ``previous`` itself
     when no stored success was read (no search was made)."""
+    settled: list[str] = field(default_factory=list)
+    """The symbols of the claims that ``settle`` added (ties on the trajectories read that
+    only one group survives on everything stored; module docstring)."""
 
 
 def _by_ending(successes: list[Trajectory], n: int) -> list[Trajectory]:
@@ -604,6 +621,7 @@ def agreement_states(
     views: int = DEFAULT_VIEWS,
     previous: Mapping[str, np.ndarray] | None = None,
     by_ending: bool = False,
+    settle: bool = False,
 ) -> AgreementResult:
     """The agreement states of the stored ``trajectories`` (module docstring; a trajectory
     given twice, by ``episode_id``, is read once).
@@ -615,7 +633,9 @@ def agreement_states(
     labelled with now (the nearest head at ``similarity``, by today's ``f_theta``), unless it
     is in no group or an earlier symbol (in ``symbols`` order) took that group, and that map
     is the search's first start (``AgreementSearch.run``). ``by_ending``: each task's
-    successes are read by how they end (``_by_ending``), not only the latest.
+    successes are read by how they end (``_by_ending``), not only the latest. ``settle``: a
+    group that ties on the trajectories read is claimed when it alone explains every stored
+    trajectory (module docstring, "Ties settled on everything stored").
     """
     n = max(1, int(per_task))
     unique = {tr.episode_id: tr for tr in trajectories if len(tr.obs)}
@@ -655,11 +675,7 @@ def agreement_states(
     group_of_unique = nearest_group(z_unique)
     group_of_obs = np.where(group_of_unique >= 0, group_of_unique, n_groups)[inverse]
 
-    per_task_groups: list[list[np.ndarray]] = [[] for _ in task_fsms]
-    per_task_wins: list[list[bool]] = [[] for _ in task_fsms]
-    for j, tr in enumerate(chosen):
-        per_task_groups[tr.task].append(group_of_obs[offsets[j] : offsets[j + 1]])
-        per_task_wins[tr.task].append(bool(tr.success))
+    per_task_groups, per_task_wins = _per_task(chosen, group_of_obs, offsets, len(task_fsms))
     search = AgreementSearch(per_task_groups, per_task_wins, task_fsms, n_groups)
     start = None
     if previous:
@@ -686,11 +702,35 @@ def agreement_states(
 
         orbits = symbol_orbits(task_fsms)
     choices = search.best_choices(assign, value)
+    full: AgreementSearch | None = None
+    settled: dict[tuple[int, int], int] = {}
+    tied = [
+        (k, group, alternatives)
+        for k in range(len(search.symbols))
+        for group, alternatives in zip(assign[k], choices[k], strict=True)
+        if alternatives != [group]
+    ]
+    if settle and tied and value >= 1.0 - 1e-12:
+        read = {tr.episode_id for tr in chosen}
+        others = [tr for tr in unique.values() if tr.episode_id not in read]
+        if others:
+            full = _search_everything(
+                chosen, group_of_obs, offsets, others, embed, nearest_group, task_fsms, n_groups
+            )
+            settled = _settle(full, assign, tied)
     states: list[ProvenState] = []
     claimed: dict[str, list[int]] = {}
     for k, symbol in enumerate(search.symbols):
         for group, alternatives in zip(assign[k], choices[k], strict=True):
-            if alternatives != [group] or is_known(head_z[group], known, similarity):
+            here, by, score = assign, search, value
+            if alternatives != [group]:
+                if (k, group) not in settled:
+                    continue
+                # the one group of the tie that explains everything stored, in this place
+                rest = tuple(g for g in assign[k] if g != group)
+                group = settled[(k, group)]
+                here, by, score = _with(assign, k, (*rest, group)), full, 1.0
+            if is_known(head_z[group], known, similarity):
                 continue
             # the latest stored success that holds the head, for the evaluator's look-up
             head = head_rows[group]
@@ -703,9 +743,7 @@ def agreement_states(
                 key=lambda i: chosen[i].episode_id,
             )
             t = int(np.flatnonzero(inverse[offsets[j] : offsets[j + 1]] == head)[0])
-            names = [symbol] + [
-                search.symbols[i] for i in search.other_symbols(assign, k, group, value)
-            ]
+            names = [symbol] + [search.symbols[i] for i in by.other_symbols(here, k, group, score)]
             claimed.setdefault(symbol, []).append(len(states))
             states.append(
                 ProvenState(
@@ -719,4 +757,67 @@ def agreement_states(
                     may_be=frozenset().union(*(orbits.get(x, {x}) for x in names)),
                 )
             )
-    return AgreementResult(states, value, claimed, heads)
+    settled_symbols = sorted({search.symbols[k] for k, _ in settled})
+    return AgreementResult(states, value, claimed, heads, settled_symbols)
+
+
+def _search_everything(
+    chosen: list[Trajectory],
+    group_of_obs: np.ndarray,
+    offsets: np.ndarray,
+    others: list[Trajectory],
+    embed,
+    nearest_group,
+    task_fsms: Sequence[nx.DiGraph],
+    n_groups: int,
+) -> AgreementSearch:
+    """An ``AgreementSearch`` over the trajectories read (``chosen``, their steps' groups
+    ``group_of_obs``) and ``others``, whose observations join the same groups by the labeling
+    function's rule (``nearest_group``). ``others`` are embedded a slice at a time, each
+    distinct image once, so the whole store is never copied at once."""
+    groups, wins = _per_task(chosen, group_of_obs, offsets, len(task_fsms))
+    for lo in range(0, len(others), _SETTLE_SLICE):
+        part = others[lo : lo + _SETTLE_SLICE]
+        obs = np.concatenate([tr.obs for tr in part])
+        first, inverse = unique_rows(obs)
+        g = nearest_group(np.asarray(embed(obs[first]), dtype=np.float32))
+        g = np.where(g >= 0, g, n_groups)[inverse]
+        bounds = np.concatenate([[0], np.cumsum([len(tr.obs) for tr in part])])
+        more_groups, more_wins = _per_task(part, g, bounds, len(task_fsms))
+        for k in range(len(task_fsms)):
+            groups[k] += more_groups[k]
+            wins[k] += more_wins[k]
+    return AgreementSearch(groups, wins, task_fsms, n_groups)
+
+
+def _per_task(
+    trajs: Sequence[Trajectory], group_of_obs: np.ndarray, offsets: np.ndarray, n_tasks: int
+) -> tuple[list[list[np.ndarray]], list[list[bool]]]:
+    """Per task, the group of each step of its trajectories among ``trajs`` (trajectory ``j``'s
+    steps are ``group_of_obs[offsets[j]:offsets[j + 1]]``) and their success bits."""
+    groups: list[list[np.ndarray]] = [[] for _ in range(n_tasks)]
+    wins: list[list[bool]] = [[] for _ in range(n_tasks)]
+    for j, tr in enumerate(trajs):
+        groups[tr.task].append(group_of_obs[offsets[j] : offsets[j + 1]])
+        wins[tr.task].append(bool(tr.success))
+    return groups, wins
+
+
+def _settle(
+    full: AgreementSearch, assign: Map, tied: list[tuple[int, int, list[int]]]
+) -> dict[tuple[int, int], int]:
+    """For each ``(symbol, group)`` slot of ``tied`` (with the groups, -1 none, that tie in
+    its place on the trajectories read, itself among them), the one of those groups that
+    alone explains every trajectory of ``full`` in that place, the rest of ``assign`` fixed;
+    slots where none or several do, or where only "none" does, are left out. The groups that
+    scored lower on the trajectories read explain fewer of them, and so fewer of ``full``'s,
+    which holds them all."""
+    out: dict[tuple[int, int], int] = {}
+    for k, group, alternatives in tied:
+        rest = tuple(g for g in assign[k] if g != group)
+        trials = [_with(assign, k, (*rest, g) if g >= 0 else rest) for g in alternatives]
+        values = full.scores(trials)
+        alone = [g for g, v in zip(alternatives, values, strict=True) if v >= 1.0 - 1e-12]
+        if len(alone) == 1 and alone[0] >= 0:
+            out[(k, group)] = alone[0]
+    return out

@@ -327,6 +327,13 @@ class LearnerConfig(ConfigFile):
     way of completing a task that was taken a few times is read after ``B_P`` has dropped it.
     For the agreement search only; the learner never reads the reserve. Off: the latest
     ``agreement_trajectories`` successes of ``B_P``, as before 2026-12-23."""
+    agreement_settle: bool = True
+    """Settle the ties of the agreement search on everything stored (``learn.agreement``,
+    "Ties settled on everything stored"; not in the paper): when the best map explains every
+    trajectory read and every one stored, a group that ties with others on the trajectories
+    read is claimed when it alone still explains every stored trajectory. It only adds
+    claims; the map and the next search's warm start are unchanged. Off: ties are claimed
+    by nobody, as before 2026-12-24's twelfth session."""
     agreement_reserve_states: int = 60_000
     """Observations the reserve of successes (``agreement_by_ending``) holds at most."""
     agreement_reserve_mib: float | None = 256.0

@@ -430,6 +430,7 @@ class Grounder:
             views=cfg.agreement_views,
             previous=self._agree_heads if cfg.agreement_warm else None,
             by_ending=cfg.agreement_by_ending,
+            settle=cfg.agreement_settle,
         )
         self._agree_heads = result.heads
         self.agreed = [dataclasses.replace(p, obs=p.obs.copy()) for p in result.states]
@@ -439,6 +440,7 @@ class Grounder:
             "agreement",
             score=round(result.agreement, 6),
             claimed=sorted(result.claimed),
+            settled=result.settled,
             states=len(self.agreed),
         )
 
