@@ -66,14 +66,15 @@ The method:
 - **Ties settled on everything stored** (``settle``; 2026-12-24, twelfth session). The search
   reads a sample (per task, ``per_task`` successes and as many failures), so a group that ties
   with others on that sample may be the only one that explains every stored trajectory. When
-  the best map explains every trajectory read and every trajectory stored too, each group
-  that ties is tried once more against everything stored, with each of the groups (or none)
-  it tied with in its place and the rest of the map fixed; if it alone still explains all of
-  them, it is claimed as well. The map, its heads (the next search's warm start) and every
-  claim made without this are unchanged: this only adds claims, on more of the same
-  evidence. Why (docs/benchmarks.md, "Ties settled on everything stored"): in Room's
-  ``b&a|(d;e;c)`` with seeds 1 and 2, the stored trajectories that tell ``e``'s cell from the
-  cells beside it were in ``B_P`` (1 and 3 of them), but not among the 300 successes read.
+  the best map explains every trajectory read, each group that ties in its place is tried
+  once more against everything stored (``B_P``, ``B_N`` and the reserve, each once), and so is
+  each of the groups (or none) it tied with, in its place with the rest of the map fixed; if
+  exactly one of them explains all of them, that group is claimed (it may be another group of
+  the tie than the map's). The map, its heads (the next search's warm start) and every claim
+  made without this are unchanged: this only adds claims, on more of the same evidence.
+  Why (docs/benchmarks.md, "Ties settled on everything stored"): in Room's ``b&a|(d;e;c)``
+  with seeds 1 and 2, the stored trajectories that tell ``e``'s cell from the cells beside
+  it were in ``B_P`` (1 and 3 of them), but not among the 300 successes read.
 
 Decisions: at most ``views`` groups per symbol; the search is local, so it may miss the best
 map (restarts); it runs on a cadence of the learner's own (``LearnerConfig.agreement_every``),
@@ -721,6 +722,7 @@ def agreement_states(
     states: list[ProvenState] = []
     claimed: dict[str, list[int]] = {}
     for k, symbol in enumerate(search.symbols):
+        done: set[int] = set()
         for group, alternatives in zip(assign[k], choices[k], strict=True):
             here, by, score = assign, search, value
             if alternatives != [group]:
@@ -730,8 +732,9 @@ def agreement_states(
                 rest = tuple(g for g in assign[k] if g != group)
                 group = settled[(k, group)]
                 here, by, score = _with(assign, k, (*rest, group)), full, 1.0
-            if is_known(head_z[group], known, similarity):
+            if group in done or is_known(head_z[group], known, similarity):
                 continue
+            done.add(group)
             # the latest stored success that holds the head, for the evaluator's look-up
             head = head_rows[group]
             j = max(

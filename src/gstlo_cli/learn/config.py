@@ -330,10 +330,10 @@ class LearnerConfig(ConfigFile):
     agreement_settle: bool = True
     """Settle the ties of the agreement search on everything stored (``learn.agreement``,
     "Ties settled on everything stored"; not in the paper): when the best map explains every
-    trajectory read and every one stored, a group that ties with others on the trajectories
-    read is claimed when it alone still explains every stored trajectory. It only adds
-    claims; the map and the next search's warm start are unchanged. Off: ties are claimed
-    by nobody, as before 2026-12-24's twelfth session."""
+    trajectory read, the groups that tie in one place on the trajectories read are tried on
+    every stored trajectory, and the one of them that alone explains them all (the rest of
+    the map fixed) is claimed. It only adds claims; the map and the next search's warm start
+    are unchanged. Off: ties claim nothing, as before 2026-12-24's twelfth session."""
     agreement_reserve_states: int = 60_000
     """Observations the reserve of successes (``agreement_by_ending``) holds at most."""
     agreement_reserve_mib: float | None = 256.0
