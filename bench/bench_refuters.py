@@ -96,7 +96,7 @@ def main() -> None:
     import gstlo_cli.evaluate.observer as observer
     from gstlo_cli.envs.render import FLOOR, KEY, LETTER, LOCK
     from gstlo_cli.evaluate.grounding import GroundJob, run_session, start_run
-    from gstlo_cli.learn.agreement import _by_ending
+    from gstlo_cli.learn.agreement import trajectories_read
     from gstlo_cli.learn.config import LearnerConfig
     from gstlo_cli.tl import compile_fsm
 
@@ -122,12 +122,11 @@ def main() -> None:
     cells = [tuple(map(int, rc)) for rc in np.argwhere(np.isin(m.kind, [FLOOR, KEY, LOCK]))]
     alts = [(s, cell) for s in symbols for cell in cells]
     stored = {tr.episode_id: tr for tr in (*g.positive, *g.negative, *g.reserve)}
-    read: set[int] = set()
-    for success in (True, False):
-        mine = [t for t in sorted(stored.values(), key=lambda t: t.episode_id)]
-        mine = [t for t in mine if t.success == success]
-        picked = _by_ending(mine, 300) if success else mine[-300:]
-        read |= {t.episode_id for t in picked}
+    cfg = g.config
+    picked = trajectories_read(
+        stored.values(), 1, cfg.agreement_trajectories, cfg.agreement_by_ending
+    )
+    read = {t.episode_id for t in picked}
     fsm = compile_fsm(args.task)
     counts = np.zeros((len(alts), 6), dtype=np.int64)  # succ, fail, stored s/f, read s/f
     first = np.zeros(len(alts), dtype=np.int64)

@@ -84,7 +84,7 @@ makes again with the same draws (its generator is seeded by the run's seed and t
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import networkx as nx
@@ -607,6 +607,24 @@ def _by_ending(successes: list[Trajectory], n: int) -> list[Trajectory]:
     return sorted(out, key=lambda tr: tr.episode_id)
 
 
+def trajectories_read(
+    trajectories: Collection[Trajectory], n_tasks: int, per_task: int, by_ending: bool
+) -> list[Trajectory]:
+    """What a search reads of ``trajectories`` (distinct episodes): per task, its latest
+    ``per_task`` successes (or that many by how they end, ``_by_ending``) and its latest
+    ``per_task`` failures."""
+    n = max(1, int(per_task))
+    chosen: list[Trajectory] = []
+    for k in range(n_tasks):
+        for success in (True, False):
+            mine = sorted(
+                (tr for tr in trajectories if tr.task == k and tr.success == success),
+                key=lambda tr: tr.episode_id,
+            )
+            chosen += _by_ending(mine, n) if success and by_ending else mine[-n:]
+    return chosen
+
+
 def agreement_states(
     trajectories: Sequence[Trajectory],
     task_fsms: Sequence[nx.DiGraph],
@@ -638,16 +656,8 @@ def agreement_states(
     group that ties on the trajectories read is claimed when it alone explains every stored
     trajectory (module docstring, "Ties settled on everything stored").
     """
-    n = max(1, int(per_task))
     unique = {tr.episode_id: tr for tr in trajectories if len(tr.obs)}
-    chosen: list[Trajectory] = []
-    for k in range(len(task_fsms)):
-        for success in (True, False):
-            mine = sorted(
-                (tr for tr in unique.values() if tr.task == k and tr.success == success),
-                key=lambda tr: tr.episode_id,
-            )
-            chosen += _by_ending(mine, n) if success and by_ending else mine[-n:]
+    chosen = trajectories_read(unique.values(), len(task_fsms), per_task, by_ending)
     wins = [tr for tr in chosen if tr.success]
     if not wins:
         return AgreementResult([], 0.0, {}, dict(previous or {}))
@@ -705,22 +715,23 @@ def agreement_states(
     choices = search.best_choices(assign, value)
     full: AgreementSearch | None = None
     settled: dict[tuple[int, int], int] = {}
-    tied = [
-        (k, group, alternatives)
-        for k in range(len(search.symbols))
-        for group, alternatives in zip(assign[k], choices[k], strict=True)
-        if alternatives != [group]
-    ]
-    if settle and tied and value >= 1.0 - 1e-12:
+    if settle and value >= 1.0 - 1e-12:
+        tied = [
+            (k, group, alternatives)
+            for k in range(len(search.symbols))
+            for group, alternatives in zip(assign[k], choices[k], strict=True)
+            if alternatives != [group]
+        ]
         read = {tr.episode_id for tr in chosen}
         others = [tr for tr in unique.values() if tr.episode_id not in read]
-        if others:
+        if tied and others:
             full = _search_everything(
-                chosen, group_of_obs, offsets, others, embed, nearest_group, task_fsms, n_groups
+                per_task_groups, per_task_wins, others, embed, nearest_group, task_fsms, n_groups
             )
             settled = _settle(full, assign, tied)
     states: list[ProvenState] = []
     claimed: dict[str, list[int]] = {}
+    settled_symbols: list[str] = []
     for k, symbol in enumerate(search.symbols):
         done: set[int] = set()
         for group, alternatives in zip(assign[k], choices[k], strict=True):
@@ -735,6 +746,8 @@ def agreement_states(
             if group in done or is_known(head_z[group], known, similarity):
                 continue
             done.add(group)
+            if by is full and symbol not in settled_symbols:
+                settled_symbols.append(symbol)
             # the latest stored success that holds the head, for the evaluator's look-up
             head = head_rows[group]
             j = max(
@@ -760,25 +773,24 @@ def agreement_states(
                     may_be=frozenset().union(*(orbits.get(x, {x}) for x in names)),
                 )
             )
-    settled_symbols = sorted({search.symbols[k] for k, _ in settled})
     return AgreementResult(states, value, claimed, heads, settled_symbols)
 
 
 def _search_everything(
-    chosen: list[Trajectory],
-    group_of_obs: np.ndarray,
-    offsets: np.ndarray,
+    read_groups: list[list[np.ndarray]],
+    read_wins: list[list[bool]],
     others: list[Trajectory],
     embed,
     nearest_group,
     task_fsms: Sequence[nx.DiGraph],
     n_groups: int,
 ) -> AgreementSearch:
-    """An ``AgreementSearch`` over the trajectories read (``chosen``, their steps' groups
-    ``group_of_obs``) and ``others``, whose observations join the same groups by the labeling
-    function's rule (``nearest_group``). ``others`` are embedded a slice at a time, each
-    distinct image once, so the whole store is never copied at once."""
-    groups, wins = _per_task(chosen, group_of_obs, offsets, len(task_fsms))
+    """An ``AgreementSearch`` over the trajectories read (per task, their steps' groups and
+    success bits, as the search had them) and ``others``, whose observations join the same
+    groups by the labeling function's rule (``nearest_group``). ``others`` are embedded a
+    slice at a time, each distinct image once, so the whole store is never copied at once."""
+    groups = [list(g) for g in read_groups]
+    wins = [list(w) for w in read_wins]
     for lo in range(0, len(others), _SETTLE_SLICE):
         part = others[lo : lo + _SETTLE_SLICE]
         obs = np.concatenate([tr.obs for tr in part])
