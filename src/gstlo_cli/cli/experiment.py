@@ -51,6 +51,14 @@ def experiment_command(
         int | None,
         typer.Option(help="Seed of the map layout (no preset; default: the environment's, 0)."),
     ] = None,
+    cell_px: Annotated[
+        int | None,
+        typer.Option(
+            "--cell-px",
+            help="Pixels per map cell of the observation (no preset; minihack: 16, the "
+            "paper's, or 8, 4, 2, 1).",
+        ),
+    ] = None,
     envs: Annotated[int | None, typer.Option(help="Parallel episodes per run.")] = None,
     task_seed: Annotated[int, typer.Option(help="Seed of the random tasks.")] = 0,
     workers: Annotated[
@@ -111,6 +119,7 @@ def experiment_command(
             preset,
             quick,
             layout_seed,
+            cell_px,
         )
         if config is not None:
             exp.overrides = ex.config_overrides(exp.methods, config, exp.overrides)
@@ -181,6 +190,7 @@ def _build(
     preset,
     quick,
     layout_seed=None,
+    cell_px=None,
 ):
     from gstlo_cli.evaluate import experiment as ex
     from gstlo_cli.evaluate.methods import check_method
@@ -202,6 +212,11 @@ def _build(
             "--layout-seed sets the map of a panel given by --env; a preset or "
             "--quick keeps its own maps"
         )
+    if cell_px is not None and (quick or preset is not None):
+        raise ValueError(
+            "--cell-px sets the observation of a panel given by --env; a preset or "
+            "--quick keeps its own"
+        )
     if quick:
         names = [env] if env else sorted({p.env for p in base.get("panels", [])}) or ["letter"]
         if any(n not in ex.QUICK["panels"] for n in names):
@@ -213,7 +228,12 @@ def _build(
             raise ValueError(f"preset {preset} has no panel on {env}")
     else:
         name = env or "letter"
-        given = (("size", size), ("letters", letters), ("layout_seed", layout_seed))
+        given = (
+            ("size", size),
+            ("letters", letters),
+            ("layout_seed", layout_seed),
+            ("cell_px", cell_px),
+        )
         options = {k: v for k, v in given if v is not None}
         label = name + "".join(f"-{k}{v}" for k, v in options.items())
         panels = [ex.Panel(label, name, options)]

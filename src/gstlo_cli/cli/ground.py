@@ -61,6 +61,14 @@ def ground_command(
     layout_seed: Annotated[int | None, typer.Option(help="Seed of the map layout.")] = None,
     obs: Annotated[str | None, typer.Option(help="Observation mode: grid or pixels.")] = None,
     noise: Annotated[float | None, typer.Option(help="Observation noise (pixel std).")] = None,
+    cell_px: Annotated[
+        int | None,
+        typer.Option(
+            "--cell-px",
+            help="Pixels per map cell of the observation (letter/room with --obs pixels; "
+            "minihack: 16, the paper's, or 8, 4, 2, 1, its tiles shrunk).",
+        ),
+    ] = None,
     max_steps: Annotated[int | None, typer.Option(help="Episode time limit.")] = None,
     envs: Annotated[int, typer.Option(help="Parallel episodes per task.")] = 16,
     threads: Annotated[
@@ -110,6 +118,7 @@ def ground_command(
             "--layout-seed": layout_seed,
             "--obs": obs,
             "--noise": noise,
+            "--cell-px": cell_px,
             "--max-steps": max_steps,
         }
         named = [flag for flag, value in given.items() if value is not None]
@@ -135,6 +144,7 @@ def ground_command(
                 layout_seed=layout_seed,
                 obs=obs,
                 noise=noise,
+                cell_px=cell_px,
                 max_steps=max_steps,
             )
             if task is None:

@@ -37,7 +37,10 @@ the date.
 
 Observation: ``uint8 [160, 160, 3]``, the 10 x 10 map cut from NLE's glyph array and drawn with
 MiniHack's own 16 x 16 tiles by one array gather (``minihack_render``); equal, pixel for pixel,
-to the same region of MiniHack's ``pixel`` observation. Optional Gaussian noise (``noise``, the
+to the same region of MiniHack's ``pixel`` observation. ``cell_px`` (a divisor of 16, default
+16, the paper's) draws each tile shrunk by area averaging instead, so ``cell_px = 8`` gives
+``[80, 80, 3]`` images (Nature-CNN input near its own 84 x 84) that every network and buffer
+handles in a quarter of the pixels; the labels and the evaluator do not depend on it. Optional Gaussian noise (``noise``, the
 standard deviation in intensity units of 0..255) is added and clipped.
 
 Episodes: ``reset(seed=...)`` seeds NetHack's core and display RNGs (no reseeding) from
@@ -76,7 +79,7 @@ from gstlo_cli.envs.minihack_layout import (
     map_text,
     shortest_plan,
 )
-from gstlo_cli.envs.minihack_render import TILE, render_glyphs
+from gstlo_cli.envs.minihack_render import CELL_PX_CHOICES, TILE, render_glyphs
 
 ACTION_NAMES = ("north", "east", "south", "west", "kick", "eat")
 CHARACTER = "val-hum-law-fem"
@@ -123,6 +126,7 @@ class MiniHackEnv(gym.Env):
     - ``layout_seed`` (int >= 0, default 0): fixes where the six objects lie.
     - ``max_steps`` (int >= 1, default 200): time limit, the episode is truncated after it.
     - ``noise`` (float >= 0, default 0): std of Gaussian observation noise, 0..255 units.
+    - ``cell_px`` (1, 2, 4, 8 or 16, default 16): pixels per map cell of the observation.
     - ``render_mode`` (None or "rgb_array").
     """
 
@@ -134,10 +138,11 @@ class MiniHackEnv(gym.Env):
         layout_seed: int = 0,
         max_steps: int = 200,
         noise: float = 0.0,
+        cell_px: int = TILE,
         render_mode: str | None = None,
         **unknown: Any,
     ) -> None:
-        known = ("layout_seed", "max_steps", "noise", "render_mode")
+        known = ("layout_seed", "max_steps", "noise", "cell_px", "render_mode")
         for name in unknown:
             raise EnvOptionError(
                 name, f"unknown option for the minihack env; known: {', '.join(known)}"
@@ -154,17 +159,28 @@ class MiniHackEnv(gym.Env):
             raise EnvOptionError("noise", f"must be a number, got {noise!r}")
         if not math.isfinite(noise) or noise < 0:
             raise EnvOptionError("noise", f"must be a finite number >= 0, got {noise}")
+        if (
+            isinstance(cell_px, bool)
+            or not isinstance(cell_px, (int, np.integer))
+            or int(cell_px) not in CELL_PX_CHOICES
+        ):
+            raise EnvOptionError(
+                "cell_px",
+                f"must be one of {', '.join(map(str, CELL_PX_CHOICES))} (pixels per map cell, "
+                f"a divisor of MiniHack's {TILE}-pixel tiles), got {cell_px!r}",
+            )
         if render_mode not in (None, "rgb_array"):
             raise EnvOptionError("render_mode", f"must be None or 'rgb_array', got {render_mode!r}")
 
         self.layout_seed = int(layout_seed)
         self.max_steps = int(max_steps)
         self.noise = float(noise)
+        self.cell_px = int(cell_px)
         self.render_mode = render_mode
         self.symbols: tuple[str, ...] = SYMBOLS
         self.object_positions: dict[str, tuple[int, int]] = layout_positions(self.layout_seed)
         self.action_names = ACTION_NAMES
-        side = MAP_SIZE * TILE
+        side = MAP_SIZE * self.cell_px
         self.observation_space = gym.spaces.Box(0, 255, (side, side, 3), dtype=np.uint8)
         self.action_space = gym.spaces.Discrete(len(ACTION_NAMES))
 
@@ -259,7 +275,7 @@ class MiniHackEnv(gym.Env):
         return self._glyphs[r0 : r0 + MAP_SIZE, c0 : c0 + MAP_SIZE]
 
     def _observe(self) -> np.ndarray:
-        self._obs = render_glyphs(self._map_glyphs())
+        self._obs = render_glyphs(self._map_glyphs(), self.cell_px)
         if self.noise > 0:
             noisy = self._obs + self.np_random.normal(0.0, self.noise, self._obs.shape)
             return np.clip(noisy, 0, 255).astype(np.uint8)
@@ -474,5 +490,5 @@ class MiniHackEnv(gym.Env):
                 glyph_maps.append(grid)
                 labels.append(frozenset((sym,)))
                 positions.append(hero)
-        obs = np.stack([render_glyphs(g) for g in glyph_maps])
+        obs = np.stack([render_glyphs(g, self.cell_px) for g in glyph_maps])
         return obs, labels, positions

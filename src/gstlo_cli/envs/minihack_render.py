@@ -4,6 +4,11 @@ MiniHack's ``GlyphMapper`` concatenates one 16 x 16 tile per map cell in a Pytho
 Here the tiles MiniHack ships (``minihack/tiles/tiles.pkl``, indexed through ``glyph2tile``) are
 stacked once per process into a ``[MAX_GLYPH, 16, 16, 3]`` array, and a crop of NLE's glyph
 array is rendered as ``glyph_images[glyphs]`` plus a transpose: the same pixels, no Python loop.
+
+``cell_px`` below 16 (a divisor of 16) renders each tile shrunk by area averaging (each output
+pixel the mean of a ``16 / cell_px`` square of the tile's pixels, rounded): the observation at a
+coarser resolution, as Atari agents see frames downscaled before the Nature CNN. 16 is the
+paper's (Appendix B) and the default.
 """
 
 from __future__ import annotations
@@ -20,9 +25,23 @@ TILE = 16
 pixels")."""
 
 
-@lru_cache(maxsize=1)
-def glyph_images() -> np.ndarray:
-    """``uint8 [MAX_GLYPH, 16, 16, 3]``: the tile of every NLE glyph, built once."""
+CELL_PX_CHOICES = (1, 2, 4, 8, 16)
+"""Pixels per map cell the renderer can draw: the divisors of ``TILE``."""
+
+
+@lru_cache(maxsize=len(CELL_PX_CHOICES))
+def glyph_images(cell_px: int = TILE) -> np.ndarray:
+    """``uint8 [MAX_GLYPH, cell_px, cell_px, 3]``: the tile of every NLE glyph (shrunk by area
+    averaging below 16 pixels), built once per size."""
+    if cell_px not in CELL_PX_CHOICES:
+        raise ValueError(f"cell_px must be one of {CELL_PX_CHOICES}, got {cell_px!r}")
+    if cell_px != TILE:
+        full = glyph_images(TILE)
+        k = TILE // cell_px
+        blocks = full.reshape(len(full), cell_px, k, cell_px, k, 3).astype(np.float32)
+        small = np.rint(blocks.mean(axis=(2, 4))).astype(np.uint8)
+        small.setflags(write=False)
+        return small
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # minihack.tiles imports the deprecated pkg_resources
         import minihack.tiles as mh_tiles
@@ -39,8 +58,8 @@ def glyph_images() -> np.ndarray:
     return images
 
 
-def render_glyphs(glyphs: np.ndarray) -> np.ndarray:
-    """``uint8 [16 h, 16 w, 3]`` image of a ``[h, w]`` glyph array (NLE's glyph ids)."""
+def render_glyphs(glyphs: np.ndarray, cell_px: int = TILE) -> np.ndarray:
+    """``uint8 [cell_px h, cell_px w, 3]`` image of a ``[h, w]`` glyph array (NLE's glyph ids)."""
     h, w = glyphs.shape
-    cells = glyph_images()[glyphs]  # [h, w, 16, 16, 3]
-    return cells.transpose(0, 2, 1, 3, 4).reshape(h * TILE, w * TILE, 3)
+    cells = glyph_images(cell_px)[glyphs]  # [h, w, cell_px, cell_px, 3]
+    return cells.transpose(0, 2, 1, 3, 4).reshape(h * cell_px, w * cell_px, 3)
