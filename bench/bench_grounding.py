@@ -15,7 +15,9 @@ same tasks and seeds as the full one) and says so in the JSON; a later call with
 seeds and the same `--out` runs only the cells it adds. The protocol's maps are those of layout
 seed 0; `--layout-seed N` runs the same tasks and seeds on another map of the environment
 (the JSON's `protocol` then says "another map", and `layout_seed` which; `--layout-seed 0` is
-the protocol's own map and reuses its cells).
+the protocol's own map and reuses its cells). `--cell-px N` gives the environment coarser
+observations (MiniHack: N pixels per map cell instead of the paper's 16; the JSON's `cell_px`
+says which), in cells of their own.
 
 Two learner settings side by side: `--config A.toml` sets the learner's hyperparameters (the
 keys to change, as `gstlo ground --config` takes them), and `--against B.toml` (or `default`)
@@ -69,6 +71,13 @@ def main() -> None:
         help="another map of the setting's environment (its layout_seed option; default 0)",
     )
     parser.add_argument(
+        "--cell-px",
+        type=int,
+        default=None,
+        help="pixels per map cell of the observation (the env's cell_px option; minihack: "
+        "16, the paper's and the default, or 8, 4, 2, 1)",
+    )
+    parser.add_argument(
         "--against",
         default=None,
         help="a second learner config (TOML, or 'default') run side by side and compared",
@@ -84,6 +93,9 @@ def main() -> None:
     other_map = bool(args.layout_seed)
     if other_map:
         extra += ["--layout-seed", str(args.layout_seed)]
+    whole_grid = extra == full
+    if args.cell_px is not None:
+        extra += ["--cell-px", str(args.cell_px)]
     budget = args.steps or budget
     out = args.out or Path("results") / f"bench-grounding-{args.setting}"
     arms = {"a": args.config}
@@ -129,10 +141,10 @@ def main() -> None:
     report = {
         "benchmark": "grounding",
         "setting": args.setting,
-        "protocol": "another map"
-        if other_map
-        else ("full" if extra == full else "part of the grid"),
+        "protocol": "another map" if other_map else ("full" if whole_grid else "part of the grid"),
         "layout_seed": args.layout_seed or 0,
+        # the observation's pixels per map cell when not the environment's own (None)
+        "cell_px": args.cell_px,
         "wall_seconds": wall,
         "target_accuracy": target,
     }

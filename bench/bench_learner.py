@@ -1,4 +1,4 @@
-"""Speed of the GSTLO learner on Letter World, learning included (issue 4: >= 2,000 steps/s).
+"""Speed of the GSTLO learner, learning included (issue 4: >= 2,000 steps/s on Letter World).
 
 Runs ``Grounder`` (through the evaluator's ``Session``, as ``gstlo ground`` does, so the
 evaluator's observer is paid for too) for a fixed environment-step budget and prints JSON:
@@ -9,11 +9,15 @@ task's FSM was fully rebuilt, the grounding accuracy at the end, and machine fac
 
 Settings: ``small`` is the built-in default of ``gstlo ground`` (Letter World 7 x 7, 3 letters,
 tasks ``a;(b|c)`` and ``b;c``); ``large`` is the paper's main map (9 x 9, 7 letters) with the
-7-subgoal task ``a;b;c;d;e;f;g``. Torch runs on one thread (``--threads``), as ``gstlo ground``
-does by default.
+7-subgoal task ``a;b;c;d;e;f;g``; ``minihack`` is the MiniHack map of the protocol (10 x 10, 6
+objects) with its task ``rock|pancake&meat&(apple|orange|stone)``, 20 k steps, at each
+``--cell-px`` in turn (pixels per map cell: 16 is the paper's 160 x 160 image, 8 and 4 its
+tiles shrunk), in one process so that the ratios are measured side by side. Torch runs on one
+thread (``--threads``), as ``gstlo ground`` does by default.
 
-    .venv/bin/python bench/bench_learner.py                      # both settings
+    .venv/bin/python bench/bench_learner.py                      # small and large
     .venv/bin/python bench/bench_learner.py --setting small --steps 300000
+    .venv/bin/python bench/bench_learner.py --setting minihack --cell-px 16,8,4
 
 To compare two versions of the learner on a noisy machine, run this script with
 ``PYTHONPATH=<other checkout>/src`` alternately with the current one; ``gstlo_cli`` in the JSON
@@ -46,6 +50,12 @@ SETTINGS: dict[str, dict[str, Any]] = {
         "tasks": ["a;b;c;d;e;f;g"],
         "steps": 100_000,
     },
+    "minihack": {
+        "env": "minihack",
+        "env_options": {},
+        "tasks": ["rock|pancake&meat&(apple|orange|stone)"],
+        "steps": 20_000,
+    },
 }
 
 
@@ -70,14 +80,18 @@ class Timers:
         setattr(obj, method, timed)
 
 
-def run_setting(name: str, steps: int, seed: int, envs: int) -> dict[str, Any]:
+def run_setting(
+    name: str, steps: int, seed: int, envs: int, env_options: dict[str, Any] | None = None
+) -> dict[str, Any]:
     from gstlo_cli.evaluate.grounding import GroundJob, Session
     from gstlo_cli.learn.config import LearnerConfig
 
     spec = SETTINGS[name]
+    options = dict(spec["env_options"]) | dict(env_options or {})
+    env_name = spec.get("env", "letter")
     job = GroundJob(
-        env="letter",
-        env_options=dict(spec["env_options"]),
+        env=env_name,
+        env_options=options,
         tasks=list(spec["tasks"]),
         seed=seed,
         steps=steps,
@@ -130,7 +144,9 @@ def run_setting(name: str, steps: int, seed: int, envs: int) -> dict[str, Any]:
     round_parts["other"] = parts["training_periods"] - sum(round_parts.values())
     return {
         "setting": name,
-        "env_options": spec["env_options"],
+        "env": env_name,
+        "env_options": options,
+        "observation_shape": list(g.obs_shape),
         "tasks": spec["tasks"],
         "envs_per_task": envs,
         "seed": seed,
@@ -159,7 +175,12 @@ def run_setting(name: str, steps: int, seed: int, envs: int) -> dict[str, Any]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--setting", choices=["small", "large", "both"], default="both")
+    parser.add_argument("--setting", choices=["small", "large", "both", "minihack"], default="both")
+    parser.add_argument(
+        "--cell-px",
+        default="16,8",
+        help="minihack: pixels per map cell, comma-separated, each run in turn (default 16,8)",
+    )
     parser.add_argument("--steps", type=int, default=None, help="budget (default per setting)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--envs", type=int, default=16, help="parallel episodes per task")
@@ -172,8 +193,19 @@ def main() -> None:
 
     torch.set_num_threads(args.threads)
     names = ["small", "large"] if args.setting == "both" else [args.setting]
+    runs: list[tuple[str, dict[str, Any]]] = []
+    for n in names:
+        if n == "minihack":
+            try:
+                sizes = [int(x) for x in args.cell_px.split(",") if x.strip()]
+            except ValueError:
+                parser.error(f"--cell-px: comma-separated integers, got {args.cell_px!r}")
+            runs += [(n, {"cell_px": px}) for px in sizes]
+        else:
+            runs.append((n, {}))
     results = [
-        run_setting(n, args.steps or SETTINGS[n]["steps"], args.seed, args.envs) for n in names
+        run_setting(n, args.steps or SETTINGS[n]["steps"], args.seed, args.envs, options)
+        for n, options in runs
     ]
     print(
         json.dumps(

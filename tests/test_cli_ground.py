@@ -41,6 +41,7 @@ def ground(*args):
         (["--task", "a;b", "--size", "-3"], "size"),
         (["--task", "missing.txt"], "no such task file"),
         (["--task", "a;b", "--steps", "0"], "--steps"),
+        (["--task", "a;b", "--cell-px", "4"], "cell_px"),
     ],
 )
 def test_bad_input_exits_2_with_a_message(tmp_path, args, message):

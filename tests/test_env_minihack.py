@@ -231,6 +231,45 @@ def test_noise_option():
     noisy.close()
 
 
+def shrink(image, k):
+    """Area average of ``k`` x ``k`` pixel blocks, rounded (the renderer's rule)."""
+    h, w, c = image.shape
+    blocks = image.reshape(h // k, k, w // k, k, c).astype(np.float64)
+    return np.rint(blocks.mean(axis=(1, 3))).astype(np.uint8)
+
+
+@pytest.mark.parametrize("cell_px", [8, 4])
+def test_cell_px_shrinks_each_tile_and_keeps_the_labels(cell_px):
+    """A coarser observation is the paper's 16-pixel one averaged over blocks, step for step,
+    and the episode (starts, labels, ends) is the same one."""
+    full, small = MiniHackEnv(layout_seed=0), MiniHackEnv(layout_seed=0, cell_px=cell_px)
+    assert small.observation_space.shape == (10 * cell_px, 10 * cell_px, 3)
+    a, info_a = full.reset(seed=3)
+    b, info_b = small.reset(seed=3)
+    k = 16 // cell_px
+    assert b.shape == (10 * cell_px, 10 * cell_px, 3) and b.dtype == np.uint8
+    assert np.array_equal(shrink(a, k), b) and info_a == info_b
+    # A walk that eats and kicks: the same labels step for step, the observation shrunk.
+    rng = np.random.default_rng(0)
+    seen = set()
+    for action in rng.integers(0, 6, size=150):
+        a, _, term_a, trunc_a, info_a = full.step(int(action))
+        b, _, term_b, trunc_b, info_b = small.step(int(action))
+        assert np.array_equal(shrink(a, k), b)
+        assert (term_a, trunc_a) == (term_b, trunc_b) and info_a == info_b
+        seen |= info_a["labels"]
+        if term_a or trunc_a:
+            break
+    # States the paper's images tell apart stay apart at this size.
+    states, _, _ = small.enumerate_states()
+    states_full, _, _ = full.enumerate_states()
+    assert states.shape[1:] == small.observation_space.shape
+    distinct = [len(np.unique(x.reshape(len(x), -1), axis=0)) for x in (states, states_full)]
+    assert distinct[0] == distinct[1]
+    full.close()
+    small.close()
+
+
 def test_time_limit_truncates():
     e = MiniHackEnv(layout_seed=0, max_steps=5)
     e.reset(seed=0)
@@ -268,6 +307,9 @@ def test_evaluator_helpers(env):
         ({"noise": float("nan")}, "noise"),
         ({"render_mode": "human"}, "render_mode"),
         ({"size": 9}, "size"),
+        ({"cell_px": 3}, "cell_px"),
+        ({"cell_px": 32}, "cell_px"),
+        ({"cell_px": 8.0}, "cell_px"),
     ],
 )
 def test_option_errors(options, option):

@@ -40,8 +40,11 @@ MiniHack's own 16 x 16 tiles by one array gather (``minihack_render``); equal, p
 to the same region of MiniHack's ``pixel`` observation. ``cell_px`` (a divisor of 16, default
 16, the paper's) draws each tile shrunk by area averaging instead, so ``cell_px = 8`` gives
 ``[80, 80, 3]`` images (Nature-CNN input near its own 84 x 84) that every network and buffer
-handles in a quarter of the pixels; the labels and the evaluator do not depend on it. Optional Gaussian noise (``noise``, the
-standard deviation in intensity units of 0..255) is added and clipped.
+handles in a quarter of the pixels; the labels and the evaluator do not depend on it. Below 4
+pixels a cell the image is 20 x 20 or smaller, and the networks' ``arch = "auto"`` takes the
+small stride-1 CNN and the 64-wide layers of letter/room (``networks.SMALL_CNN_MAX_SIDE``).
+Optional Gaussian noise (``noise``, the standard deviation in intensity units of 0..255) is
+added and clipped.
 
 Episodes: ``reset(seed=...)`` seeds NetHack's core and display RNGs (no reseeding) from
 ``np_random``, so the same seeds give the same observations bit for bit. The hero arrives on a
