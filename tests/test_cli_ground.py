@@ -159,3 +159,27 @@ def test_resuming_a_checkpoint_with_another_head_count_says_how(tmp_path, fast_c
     (run / "config.toml").write_text(saved)
     again = ground("--resume", str(run), "--steps", "1600")
     assert again.exit_code in (0, 1), again.output
+
+
+def test_minihack_run_with_coarser_observations(tmp_path, fast_config, monkeypatch):
+    """``--cell-px`` reaches the env and the run directory; a resume keeps it and refuses a
+    new one. Real NLE, in a temporary working directory."""
+    pytest.importorskip("nle")
+    pytest.importorskip("minihack")
+    monkeypatch.chdir(tmp_path)
+    run = tmp_path / "mh"
+    args = ["--env", "minihack", "--task", "apple|rock", "--envs", "2", "--max-steps", "20"]
+    result = ground(
+        *args, "--cell-px", "4", "--steps", "300", "--config", str(fast_config),
+        "--out", str(run), "--json",
+    )  # fmt: skip
+    assert result.exit_code in (0, 1), result.output
+    summary = json.loads(result.output)
+    assert summary["env_steps"] >= 300 and summary["run_dir"] == str(run)
+    started = json.loads((run / "run.json").read_text())
+    assert started["env_options"]["cell_px"] == 4
+    again = ground("--resume", str(run), "--cell-px", "8")
+    assert again.exit_code == 2 and "--cell-px" in again.output
+    more = ground("--resume", str(run), "--steps", "600", "--json")
+    assert more.exit_code in (0, 1), more.output
+    assert json.loads(more.output)["env_steps"] >= 600
