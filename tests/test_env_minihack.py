@@ -193,7 +193,7 @@ def test_render_equals_minihack_pixel_observation():
     """Our glyph-indexed render equals MiniHack's own ``pixel`` key on the map region."""
     from minihack.base import MiniHack
 
-    e = MiniHackEnv(layout_seed=2)
+    e = MiniHackEnv(layout_seed=2, stairs=True)
     mh = MiniHack(
         des_file=level_des(e.object_positions),
         observation_keys=("pixel", "glyphs", "blstats"),
@@ -219,6 +219,29 @@ def test_render_equals_minihack_pixel_observation():
     finally:
         mh.close()
         e.close()
+
+
+def test_arrival_staircase_is_drawn_as_floor_unless_asked_for():
+    """Where an episode started shows in no image by default: the hero at one cell with the map
+    untouched is one image whatever the start; with ``stairs=True`` NetHack's staircase stays."""
+    images = {}
+    for stairs in (False, True):
+        e = MiniHackEnv(layout_seed=0, stairs=stairs)
+        seen = set()
+        starts = set()
+        for seed in range(6):
+            _, info = e.reset(seed=seed)
+            starts.add(info["agent_pos"])
+            for a in [0] * 10 + [3] * 10:  # to the top-left corner (walking over objects)
+                obs, _, _, _, info = e.step(a)
+            assert info["agent_pos"] == (0, 0)
+            seen.add(obs.tobytes())
+            glyphs = e._map_glyphs()
+            assert (glyphs == e._upstair_glyph).sum() == 1  # NetHack's map keeps it
+        images[stairs] = len(seen)
+        e.close()
+    assert len(starts) > 1
+    assert images[False] == 1 and images[True] == len(starts)
 
 
 def test_noise_option():
@@ -310,6 +333,7 @@ def test_evaluator_helpers(env):
         ({"cell_px": 3}, "cell_px"),
         ({"cell_px": 32}, "cell_px"),
         ({"cell_px": 8.0}, "cell_px"),
+        ({"stairs": "yes"}, "stairs"),
     ],
 )
 def test_option_errors(options, option):

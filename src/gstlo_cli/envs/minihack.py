@@ -46,6 +46,17 @@ small stride-1 CNN and the 64-wide layers of letter/room (``networks.SMALL_CNN_M
 Optional Gaussian noise (``noise``, the standard deviation in intensity units of 0..255) is
 added and clipped.
 
+The arrival staircase (decision, 2026-12-24): NetHack leaves an up staircase on the cell where
+the hero arrived, a cell it draws per episode, so with it drawn every image of an episode tells
+where that episode started, and each state of the map comes in as many images as there are
+start cells. The paper says nothing of stairs, and the evaluator's ``enumerate_states`` never drew
+one. In the MiniHack runs of 2026-12-24 (``cell_px = 8``) the 317 end states proven by
+``pancake|stone&meat&orange|(rock;apple)`` were nearly all the hero on the pancake's cell, each
+another image, and every training period at ``v0`` found 45 to 200 new candidates until ``v0``
+was given up as a dead end. So by default (``stairs = False``) the staircase is drawn as the
+floor it stands on; ``stairs = True`` draws NetHack's map as it is (the observations before
+2026-12-24). Only the picture changes: NetHack, the labels and the evaluator are the same.
+
 Episodes: ``reset(seed=...)`` seeds NetHack's core and display RNGs (no reseeding) from
 ``np_random``, so the same seeds give the same observations bit for bit. The hero arrives on a
 cell NetHack draws (different per episode), never on an object: starts on an object are redrawn.
@@ -87,9 +98,11 @@ from gstlo_cli.envs.minihack_render import CELL_PX_CHOICES, TILE, render_glyphs
 ACTION_NAMES = ("north", "east", "south", "west", "kick", "eat")
 CHARACTER = "val-hum-law-fem"
 
-# NetHack 3.6 display.h/defsym.h: index of the lit room floor and the up staircase in the cmap.
+# NetHack 3.6 display.h/defsym.h: cmap indices of solid stone, the lit room floor and the up
+# staircase.
 S_ROOM = 19
 S_STONE = 0
+S_UPSTAIR = 23
 
 _ESC = 27
 _SPACE = ord(" ")
@@ -130,6 +143,8 @@ class MiniHackEnv(gym.Env):
     - ``max_steps`` (int >= 1, default 200): time limit, the episode is truncated after it.
     - ``noise`` (float >= 0, default 0): std of Gaussian observation noise, 0..255 units.
     - ``cell_px`` (1, 2, 4, 8 or 16, default 16): pixels per map cell of the observation.
+    - ``stairs`` (bool, default False): draw the up staircase of the arrival cell (module
+      docstring); False draws it as floor.
     - ``render_mode`` (None or "rgb_array").
     """
 
@@ -142,10 +157,11 @@ class MiniHackEnv(gym.Env):
         max_steps: int = 200,
         noise: float = 0.0,
         cell_px: int = TILE,
+        stairs: bool = False,
         render_mode: str | None = None,
         **unknown: Any,
     ) -> None:
-        known = ("layout_seed", "max_steps", "noise", "cell_px", "render_mode")
+        known = ("layout_seed", "max_steps", "noise", "cell_px", "stairs", "render_mode")
         for name in unknown:
             raise EnvOptionError(
                 name, f"unknown option for the minihack env; known: {', '.join(known)}"
@@ -172,6 +188,8 @@ class MiniHackEnv(gym.Env):
                 f"must be one of {', '.join(map(str, CELL_PX_CHOICES))} (pixels per map cell, "
                 f"a divisor of MiniHack's {TILE}-pixel tiles), got {cell_px!r}",
             )
+        if not isinstance(stairs, (bool, np.bool_)):
+            raise EnvOptionError("stairs", f"must be true or false, got {stairs!r}")
         if render_mode not in (None, "rgb_array"):
             raise EnvOptionError("render_mode", f"must be None or 'rgb_array', got {render_mode!r}")
 
@@ -179,6 +197,7 @@ class MiniHackEnv(gym.Env):
         self.max_steps = int(max_steps)
         self.noise = float(noise)
         self.cell_px = int(cell_px)
+        self.stairs = bool(stairs)
         self.render_mode = render_mode
         self.symbols: tuple[str, ...] = SYMBOLS
         self.object_positions: dict[str, tuple[int, int]] = layout_positions(self.layout_seed)
@@ -198,6 +217,7 @@ class MiniHackEnv(gym.Env):
         self._symbol_of_glyph = {g: s for s, g in self._glyph_of.items()}
         self._floor_glyph = nethack.GLYPH_CMAP_OFF + S_ROOM
         self._stone_glyph = nethack.GLYPH_CMAP_OFF + S_STONE
+        self._upstair_glyph = nethack.GLYPH_CMAP_OFF + S_UPSTAIR
         self._nle = MiniHack(
             des_file=level_des(self.object_positions),
             observation_keys=("glyphs", "blstats", "message"),
@@ -278,7 +298,10 @@ class MiniHackEnv(gym.Env):
         return self._glyphs[r0 : r0 + MAP_SIZE, c0 : c0 + MAP_SIZE]
 
     def _observe(self) -> np.ndarray:
-        self._obs = render_glyphs(self._map_glyphs(), self.cell_px)
+        glyphs = self._map_glyphs()
+        if not self.stairs:
+            glyphs = np.where(glyphs == self._upstair_glyph, self._floor_glyph, glyphs)
+        self._obs = render_glyphs(glyphs, self.cell_px)
         if self.noise > 0:
             noisy = self._obs + self.np_random.normal(0.0, self.noise, self._obs.shape)
             return np.clip(noisy, 0, 255).astype(np.uint8)
