@@ -178,6 +178,7 @@ def test_minihack_run_with_coarser_observations(tmp_path, fast_config, monkeypat
     assert summary["env_steps"] >= 300 and summary["run_dir"] == str(run)
     started = json.loads((run / "run.json").read_text())
     assert started["env_options"]["cell_px"] == 4
+    assert started["env_options"]["stairs"] is False  # saved as decided
     again = ground("--resume", str(run), "--cell-px", "8")
     assert again.exit_code == 2 and "--cell-px" in again.output
     more = ground("--resume", str(run), "--steps", "600", "--json")

@@ -76,3 +76,27 @@ def test_a_run_saves_its_time_limit_and_keeps_it_when_the_default_changes(tmp_pa
     given = GroundJob(env="room", env_options={"size": 7, "max_steps": 33}, tasks=["a"], num_envs=2)
     start_run(given, LearnerConfig(), tmp_path / "given").close()
     assert read_json(tmp_path / "given" / "run.json", "x")["env_options"]["max_steps"] == 33
+
+
+def test_a_minihack_run_saved_before_the_staircase_default_keeps_it_drawn(tmp_path, monkeypatch):
+    """MiniHack draws the arrival staircase as floor since 2026-12-24 (``stairs = False``): a
+    run started now saves that, and a ``run.json`` that holds nothing about it (a run started
+    before) is read as drawn, so a resumed old run sees the images it learned on."""
+    pytest.importorskip("nle")
+    pytest.importorskip("minihack")
+    from gstlo_cli.evaluate.grounding import GroundJob, read_json
+
+    monkeypatch.chdir(tmp_path)
+    old = GroundJob(env="minihack", env_options={"max_steps": 200}, tasks=["apple"]).to_json()
+    assert GroundJob.from_json(old).env_options == {"max_steps": 200, "stairs": True}
+    given = GroundJob(env="minihack", env_options={"stairs": False}, tasks=["apple"]).to_json()
+    assert GroundJob.from_json(given).env_options == {"stairs": False}
+    room = GroundJob(env="room", env_options={"max_steps": 9}, tasks=["a"]).to_json()
+    assert "stairs" not in GroundJob.from_json(room).env_options
+    from gstlo_cli.evaluate.grounding import start_run
+    from gstlo_cli.learn.config import LearnerConfig
+
+    job = GroundJob(env="minihack", env_options={"max_steps": 10}, tasks=["apple"], num_envs=1)
+    start_run(job, LearnerConfig(), tmp_path / "run").close()
+    saved = read_json(tmp_path / "run" / "run.json", "run description")["env_options"]
+    assert saved == {"max_steps": 10, "stairs": False}

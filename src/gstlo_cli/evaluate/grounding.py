@@ -73,6 +73,10 @@ class GroundJob:
             size = job.env_options.get("size", 11)
             if isinstance(size, int) and not isinstance(size, bool):
                 job.env_options = {**job.env_options, "max_steps": old_limit(size)}
+        if job.env == "minihack" and "stairs" not in job.env_options:
+            # Every MiniHack run started since 2026-12-24 saves whether the arrival staircase
+            # is drawn (``start_run``); one that holds nothing was started when it always was.
+            job.env_options = {**job.env_options, "stairs": True}
         return job
 
 
@@ -549,9 +553,16 @@ def start_run(job: GroundJob, config: Any, root: Path) -> Any:
     session = _make_session(job, config, root)
     # The environment's time limit is saved as decided too, so that a later change of a
     # default (Room's, 2026-12-21) does not change a run when it is resumed.
-    limit = getattr(session.evaluator_env.unwrapped, "max_steps", None)
+    # So is MiniHack's arrival staircase (drawn or not: its default changed on 2026-12-24).
+    unwrapped = session.evaluator_env.unwrapped
+    decided: dict[str, Any] = {}
+    limit = getattr(unwrapped, "max_steps", None)
     if "max_steps" not in job.env_options and isinstance(limit, int):
-        job.env_options = {**job.env_options, "max_steps": limit}
+        decided["max_steps"] = limit
+    if job.env == "minihack" and "stairs" not in job.env_options:
+        decided["stairs"] = bool(unwrapped.stairs)
+    if decided:
+        job.env_options = {**job.env_options, **decided}
         atomic_write_json(root / "run.json", job.to_json())
     return session
 
