@@ -52,7 +52,7 @@ where that episode started, and each state of the map comes in as many images as
 start cells. The paper says nothing of stairs, and the evaluator's ``enumerate_states`` never drew
 one. In the MiniHack runs of 2026-12-24 (``cell_px = 8``) the 317 end states proven by
 ``pancake|stone&meat&orange|(rock;apple)`` were nearly all the hero on the pancake's cell, each
-another image, and every training period at ``v0`` found 45 to 200 new candidates until ``v0``
+another image, and every training period at ``v0`` found 45 to 203 new candidates until ``v0``
 was given up as a dead end. So by default (``stairs = False``) the staircase is drawn as the
 floor it stands on; ``stairs = True`` draws NetHack's map as it is (the observations before
 2026-12-24). Only the picture changes: NetHack, the labels and the evaluator are the same.
