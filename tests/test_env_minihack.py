@@ -272,7 +272,7 @@ def test_cell_px_shrinks_each_tile_and_keeps_the_labels(cell_px):
     k = 16 // cell_px
     assert b.shape == (10 * cell_px, 10 * cell_px, 3) and b.dtype == np.uint8
     assert np.array_equal(shrink(a, k), b) and info_a == info_b
-    # A walk that eats and kicks: the same labels step for step, the observation shrunk.
+    # A random walk that eats: the same labels step for step, the observation shrunk.
     rng = np.random.default_rng(0)
     seen = set()
     for action in rng.integers(0, 6, size=150):
@@ -283,6 +283,7 @@ def test_cell_px_shrinks_each_tile_and_keeps_the_labels(cell_px):
         seen |= info_a["labels"]
         if term_a or trunc_a:
             break
+    assert seen  # the labels were compared where some hold, not only where none do
     # States the paper's images tell apart stay apart at this size.
     states, _, _ = small.enumerate_states()
     states_full, _, _ = full.enumerate_states()

@@ -84,7 +84,8 @@ def test_a_minihack_run_saved_before_the_staircase_default_keeps_it_drawn(tmp_pa
     before) is read as drawn, so a resumed old run sees the images it learned on."""
     pytest.importorskip("nle")
     pytest.importorskip("minihack")
-    from gstlo_cli.evaluate.grounding import GroundJob, read_json
+    from gstlo_cli.evaluate.grounding import GroundJob, read_json, start_run
+    from gstlo_cli.learn.config import LearnerConfig
 
     monkeypatch.chdir(tmp_path)
     old = GroundJob(env="minihack", env_options={"max_steps": 200}, tasks=["apple"]).to_json()
@@ -93,8 +94,6 @@ def test_a_minihack_run_saved_before_the_staircase_default_keeps_it_drawn(tmp_pa
     assert GroundJob.from_json(given).env_options == {"stairs": False}
     room = GroundJob(env="room", env_options={"max_steps": 9}, tasks=["a"]).to_json()
     assert "stairs" not in GroundJob.from_json(room).env_options
-    from gstlo_cli.evaluate.grounding import start_run
-    from gstlo_cli.learn.config import LearnerConfig
 
     job = GroundJob(env="minihack", env_options={"max_steps": 10}, tasks=["apple"], num_envs=1)
     start_run(job, LearnerConfig(), tmp_path / "run").close()
