@@ -501,6 +501,10 @@ class LearnerConfig(ConfigFile):
         _positive(self.ff, "ff.", ["batch_size", "target_update_every"])
         if self.ppo.hidden_size is not None and self.ppo.hidden_size < 1:
             raise ConfigError("ppo.hidden_size", "must be >= 1 or none")
+        if not self.ppo.novelty_bonus >= 0:
+            raise ConfigError("ppo.novelty_bonus", "must be >= 0 (0 turns it off)")
+        if not 10 <= self.ppo.novelty_table_bits <= 30:
+            raise ConfigError("ppo.novelty_table_bits", "must be in 10..30")
 
 
 # -- helpers -------------------------------------------------------------------------------

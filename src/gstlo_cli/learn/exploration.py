@@ -110,6 +110,15 @@ class PPOConfig:
     """Feed the CNN embedding beside the GRU output to actor and critic (Appendix E is vague)."""
     adam_eps: float = 1e-5
     """Adam epsilon (CleanRL default)."""
+    novelty_bonus: float = 0.0
+    """beta of a count-based exploration bonus ``beta / sqrt(N(o))`` added to ``pi_exp``'s
+    reward at each of its steps, ``N(o)`` the times this task's episodes reached the exact
+    observation ``o`` so far (guided steps included). Not in the paper (0: the success reward
+    alone, the paper's); ``Grounder`` keeps the counts (module docstring of ``learn.grounder``).
+    """
+    novelty_table_bits: int = 22
+    """log2 of the size of the visit-count table of ``novelty_bonus`` (observations are counted
+    by their 8-byte key modulo the size; two that share a slot share a count)."""
 
 
 def _layer_init(layer: nn.Linear, std: float) -> nn.Linear:

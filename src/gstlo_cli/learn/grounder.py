@@ -327,6 +327,13 @@ class Grounder:
         self._landings: dict[tuple[int, int], int] = {}
         """(observation key, action) -> bit set of the important states (indices into S_I) the
         guided runs were seen to step onto by that action (``ff.avoid_completing``)."""
+        self._visits: list[np.ndarray] = (
+            [np.zeros(1 << cfg.ppo.novelty_table_bits, dtype=np.int32) for _ in tasks]
+            if cfg.ppo.novelty_bonus > 0 and self.explorers
+            else []
+        )
+        """Per task: visit counts of the observations its episodes reached, by key slot
+        (``ppo.novelty_bonus``)."""
         self._losses: dict[str, float] = {}
         self._runs: list[_TaskRun] | None = None
         self._period = cfg.train_every * sum(int(e.num_envs) for e in envs)
@@ -758,10 +765,13 @@ class Grounder:
         if ppo is not None:
             # At a reopened node only the successes that avoided its known children count.
             rewarded = success & ~run.touched
+            reward = np.where(rewarded, cfg.success_reward, 0.0)
+            if self._visits:
+                reward = reward + self._novelty(k, reached)
             ppo.record(
                 run.obs,
                 actions,
-                np.where(rewarded, cfg.success_reward, 0.0).astype(np.float32),
+                reward.astype(np.float32),
                 ended,
                 explore,
                 extras,
@@ -781,6 +791,14 @@ class Grounder:
         self._since_metrics += n
         if ppo is not None and ppo.ready():
             self._losses.update(ppo.update())
+
+    def _novelty(self, k: int, reached: np.ndarray) -> np.ndarray:
+        """float [n]: ``ppo.novelty_bonus / sqrt(N)`` for each row's reached observation, its
+        visit count ``N`` in task ``k`` taken after counting this step's visits."""
+        visits = self._visits[k]
+        slots = obs_keys(reached) & (len(visits) - 1)
+        np.add.at(visits, slots, 1)
+        return self.config.ppo.novelty_bonus / np.sqrt(visits[slots].astype(np.float64))
 
     def _forbidden(self, k: int, run: _TaskRun, rows: np.ndarray, keys: np.ndarray) -> np.ndarray:
         """bool [len(rows), n_actions]: the actions seen to step onto a state that completes
@@ -1353,6 +1371,11 @@ class Grounder:
             "positive": tensor_tree(self.positive.state_dict()),
             "negative": tensor_tree(self.negative.state_dict()),
             "reserve": tensor_tree(self.reserve.state_dict()),
+            # the visited slots and their counts, per task (ppo.novelty_bonus)
+            "visits": [
+                torch.from_numpy(np.stack([np.flatnonzero(v), v[v > 0]]).astype(np.int64))
+                for v in self._visits
+            ],
             "torch_rng": torch.get_rng_state(),
         }
 
@@ -1451,6 +1474,13 @@ class Grounder:
         # checkpoints written before 2026-12-23 keep no reserve
         if "reserve" in state:
             self.reserve.load_state_dict(array_tree(state["reserve"]))
+        # checkpoints written before 2026-12-24 (fourteenth session) hold no visit counts
+        saved = state.get("visits", [])
+        for k, v in enumerate(self._visits):
+            v[:] = 0
+            if k < len(saved) and saved[k].numel():
+                slots, counts = saved[k].numpy()
+                v[slots] = counts
         torch.set_rng_state(state["torch_rng"])
         self._si_emb = np.zeros((0, self.representation.dim), dtype=np.float32)
         self._refresh_si()
