@@ -330,6 +330,9 @@ def test_config_round_trip_and_errors(tmp_path):
         LearnerConfig.from_dict({"node_turn_steps": -1})
     with pytest.raises(ConfigError, match="'train_every'.*integer"):
         LearnerConfig.from_dict({"train_every": "5"})
+    with pytest.raises(ConfigError, match="'ppo.novelty_bonus'.*>= 0"):
+        LearnerConfig.from_dict({"ppo": {"novelty_bonus": -0.1}})
+    assert LearnerConfig.from_dict({"ppo": {"novelty_bonus": 0.05}}).ppo.novelty_bonus == 0.05
 
 
 def test_buffers_are_bounded_by_memory_as_well_as_states(tmp_path):
@@ -757,3 +760,42 @@ def test_a_checkpoint_taken_between_turns_resumes_as_the_run_goes_on(tmp_path):
     later = [(e["event"], e["node"]) for e in turns if e["env_steps"] > 7000]
     assert ("working_node", first) in later
     assert "deferred" in [kind for kind, _ in later]
+
+
+def _novelty_grounder(bonus: float) -> Grounder:
+    cfg = small_ppo(small_config())
+    cfg.ppo.novelty_bonus = bonus
+    cfg.ppo.novelty_table_bits = 12
+    return Grounder(TinyLetterVec(8, "a;b", LETTERS), ["a;b"], cfg, seed=0)
+
+
+def test_novelty_bonus_is_beta_over_the_root_of_each_observations_visits():
+    """``ppo.novelty_bonus``: ``beta / sqrt(N)``, ``N`` the visits of the exact observation in
+    the task so far, this step's included (two rows on one view count twice)."""
+    g = _novelty_grounder(0.5)
+    views = cell_views(g.envs[0], (1, 1), (1, 1), (3, 3))
+    np.testing.assert_allclose(g._novelty(0, views), [0.5 / 2**0.5, 0.5 / 2**0.5, 0.5])
+    np.testing.assert_allclose(g._novelty(0, views[2:]), [0.5 / 2**0.5])
+    assert int(g._visits[0].sum()) == 4
+    assert _novelty_grounder(0.0)._visits == []  # off: nothing counted, nothing kept
+
+
+def test_novelty_bonus_changes_pi_exps_learning_and_resumes_exactly(tmp_path):
+    """Every reached observation is counted once per step, the counts travel in checkpoints,
+    and the resumed run learns what the uninterrupted one learns; the bonus reaches PPO."""
+    torch.set_num_threads(1)
+    g = _novelty_grounder(0.5)
+    g.run(1500)
+    g.restart_episodes()
+    torch.save(g.state_dict(), tmp_path / "ck.pt")
+    g.run(3000)
+    assert int(g._visits[0].sum()) == g.env_steps
+    h = _novelty_grounder(0.5)
+    h.load_state_dict(torch.load(tmp_path / "ck.pt", weights_only=True))
+    h.run(3000)
+    np.testing.assert_array_equal(h._visits[0], g._visits[0])
+    assert h.losses == g.losses and h.log == g.log
+    plain = _novelty_grounder(0.0)
+    plain.run(3000)
+    assert plain.env_steps == g.env_steps
+    assert plain.losses["ppo_value_loss"] != g.losses["ppo_value_loss"]

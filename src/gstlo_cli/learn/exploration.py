@@ -763,6 +763,8 @@ class RecurrentPPO:
             0.0 if var == 0 else float(1 - np.var(y_true - y_pred) / var)
         )
         out["ppo_active_steps"] = float(act_mask.sum())
+        # the success reward and any novelty bonus (LearnerConfig.ppo.novelty_bonus) per step
+        out["ppo_reward_mean"] = float(ro.rewards[:-1][act_mask].mean()) if act_mask.any() else 0.0
         out["ppo_episodes_ended"] = float((ro.dones[:-1] & act_mask).sum())
         self.n_updates += 1
         self.store.keep_last()
