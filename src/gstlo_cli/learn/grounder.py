@@ -86,6 +86,15 @@ Decisions where the paper is vague are documented on ``LearnerConfig`` fields an
   environment with a seed derived from the run seed and the number of episodes so far;
   ``restart_episodes()`` does the same to a running grounder, so an uninterrupted run that calls
   it at each checkpoint follows exactly the path of a resumed one.
+- Exploration bonus (``ppo.novelty_bonus``, not in the paper, 0 by default): ``pi_exp``'s
+  reward at each step adds ``beta / sqrt(N(o))``, ``N(o)`` the times this task's episodes
+  reached the exact observation ``o`` (guided steps included), counted in a table of
+  ``2 ** ppo.novelty_table_bits`` slots by the observation's 8-byte key (``obs_keys``), kept
+  through restarts and saved in checkpoints. It reads nothing but the observations. Why: in
+  three of MiniHack's six protocol tasks uniform random actions never succeed, so the success
+  reward alone gives PPO nothing; a state where food was eaten or a stone kicked shows a map
+  seen more rarely, so the count bonus pays for changing it. With observation noise every image
+  is new and the bonus is ``beta`` at every step: no lead.
 - Speed: per-step arrival detection, FF guidance and the FF targets read ``f_theta`` and
   ``F_theta`` through per-observation caches, emptied when those networks change and by
   ``restart_episodes`` / ``load_state_dict`` (so a resumed run recomputes what an uninterrupted
