@@ -762,10 +762,11 @@ def test_a_checkpoint_taken_between_turns_resumes_as_the_run_goes_on(tmp_path):
     assert "deferred" in [kind for kind, _ in later]
 
 
-def _novelty_grounder(bonus: float) -> Grounder:
+def _novelty_grounder(bonus: float, episodic: bool = False) -> Grounder:
     cfg = small_ppo(small_config())
     cfg.ppo.novelty_bonus = bonus
     cfg.ppo.novelty_table_bits = 12
+    cfg.ppo.novelty_episodic = episodic
     return Grounder(TinyLetterVec(8, "a;b", LETTERS), ["a;b"], cfg, seed=0)
 
 
@@ -799,3 +800,36 @@ def test_novelty_bonus_changes_pi_exps_learning_and_resumes_exactly(tmp_path):
     plain.run(3000)
     assert plain.env_steps == g.env_steps
     assert plain.losses["ppo_value_loss"] != g.losses["ppo_value_loss"]
+
+
+def test_episodic_novelty_pays_only_an_observations_first_visit_in_its_episode(tmp_path):
+    """``ppo.novelty_episodic``: a view seen before in the row's episode earns 0 (its count
+    still grows), a new episode pays again; a resumed run equals the uninterrupted one."""
+    torch.set_num_threads(1)
+    g = _novelty_grounder(0.5, episodic=True)
+    g._reset_all()
+    run = g._runs[0]
+    start = run.obs[0].copy()
+    other = cell_views(g.envs[0], (1, 1), (3, 3))
+    both = np.stack([start, other[1]] + [start] * (run.n - 2))
+    run.t[:] = 1
+    first = g._novelty(0, both, run)
+    assert first[0] == 0.0  # row 0 is back at its start view
+    assert first[1] > 0.0  # row 1 sees a view new to its episode
+    run.t[:] = 2
+    again = g._novelty(0, both, run)
+    assert again[1] == 0.0 and again[0] == 0.0
+    assert int(g._visits[0][obs_keys(other[1:2]) & 4095][0]) == 2  # counted both times
+    g = _novelty_grounder(0.5, episodic=True)
+    g.run(1500)
+    g.restart_episodes()
+    torch.save(g.state_dict(), tmp_path / "ck.pt")
+    g.run(3000)
+    h = _novelty_grounder(0.5, episodic=True)
+    h.load_state_dict(torch.load(tmp_path / "ck.pt", weights_only=True))
+    h.run(3000)
+    assert h.losses == g.losses and h.log == g.log
+    every = _novelty_grounder(0.5)
+    every.run(3000)
+    assert every.env_steps == g.env_steps
+    assert every.losses["ppo_value_loss"] != g.losses["ppo_value_loss"]  # it reaches PPO

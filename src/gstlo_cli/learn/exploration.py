@@ -119,6 +119,9 @@ class PPOConfig:
     novelty_table_bits: int = 22
     """log2 of the size of the visit-count table of ``novelty_bonus`` (observations are counted
     by their 8-byte key modulo the size; two that share a slot share a count)."""
+    novelty_episodic: bool = False
+    """Pay ``novelty_bonus`` only at the first visit of ``o`` in the episode (NovelD's episodic
+    restriction, Zhang et al. 2021); ``N(o)`` still counts every visit. False: at every step."""
 
 
 def _layer_init(layer: nn.Linear, std: float) -> nn.Linear:

@@ -94,7 +94,10 @@ Decisions where the paper is vague are documented on ``LearnerConfig`` fields an
   three of MiniHack's six protocol tasks uniform random actions never succeed, so the success
   reward alone gives PPO nothing; a state where food was eaten or a stone kicked shows a map
   seen more rarely, so the count bonus pays for changing it. With observation noise every image
-  is new and the bonus is ``beta`` at every step: no lead.
+  is new and the bonus is ``beta`` at every step: no lead. ``ppo.novelty_episodic`` (off by
+  default) pays it only at an observation's first visit in the episode (NovelD's episodic
+  restriction): going back and forth earns nothing, covering the map (and, after a meal or a
+  kick, covering it again in its changed state) does.
 - Speed: per-step arrival detection, FF guidance and the FF targets read ``f_theta`` and
   ``F_theta`` through per-observation caches, emptied when those networks change and by
   ``restart_episodes`` / ``load_state_dict`` (so a resumed run recomputes what an uninterrupted
@@ -204,6 +207,8 @@ class _TaskRun:
         self.cond_index = np.full(n, -1, dtype=np.int64)
         self.node = np.array(["v0"] * n, dtype=object)
         self.hidden: Any = None
+        self.ep_keys: np.ndarray | None = None
+        """int64 [n, length + 1]: the keys of ``ep_obs`` (only with ``ppo.novelty_episodic``)."""
 
     def grow(self) -> None:
         length = self.ep_act.shape[1] * 2
@@ -212,6 +217,10 @@ class _TaskRun:
         act = np.zeros((self.n, length), dtype=np.int64)
         act[:, : self.ep_act.shape[1]] = self.ep_act
         self.ep_obs, self.ep_act = obs, act
+        if self.ep_keys is not None:
+            keys = np.zeros((self.n, length + 1), dtype=np.int64)
+            keys[:, : self.ep_keys.shape[1]] = self.ep_keys
+            self.ep_keys = keys
 
 
 class Grounder:
@@ -706,6 +715,10 @@ class Grounder:
         run.episode_ids[mask] = ids
         run.t[mask] = 0
         run.ep_obs[mask, 0] = obs[mask]
+        if self._visits and self.config.ppo.novelty_episodic:
+            if run.ep_keys is None:
+                run.ep_keys = np.zeros((run.n, run.ep_act.shape[1] + 1), dtype=np.int64)
+            run.ep_keys[mask, 0] = obs_keys(obs[mask])
         run.path[mask] = 0
         if path:
             run.path[np.ix_(mask, np.arange(len(path)))] = np.asarray(path)
@@ -776,7 +789,7 @@ class Grounder:
             rewarded = success & ~run.touched
             reward = np.where(rewarded, cfg.success_reward, 0.0)
             if self._visits:
-                reward = reward + self._novelty(k, reached)
+                reward = reward + self._novelty(k, reached, run)
             ppo.record(
                 run.obs,
                 actions,
@@ -801,13 +814,23 @@ class Grounder:
         if ppo is not None and ppo.ready():
             self._losses.update(ppo.update())
 
-    def _novelty(self, k: int, reached: np.ndarray) -> np.ndarray:
+    def _novelty(self, k: int, reached: np.ndarray, run: _TaskRun | None = None) -> np.ndarray:
         """float [n]: ``ppo.novelty_bonus / sqrt(N)`` for each row's reached observation, its
-        visit count ``N`` in task ``k`` taken after counting this step's visits."""
+        visit count ``N`` in task ``k`` taken after counting this step's visits. With
+        ``ppo.novelty_episodic`` and ``run`` (whose ``t`` indexes this step's observation), 0 for
+        the rows that saw the observation before in their episode."""
         visits = self._visits[k]
-        slots = obs_keys(reached) & (len(visits) - 1)
+        keys = obs_keys(reached)
+        slots = keys & (len(visits) - 1)
         np.add.at(visits, slots, 1)
-        return self.config.ppo.novelty_bonus / np.sqrt(visits[slots].astype(np.float64))
+        bonus = self.config.ppo.novelty_bonus / np.sqrt(visits[slots].astype(np.float64))
+        if run is not None and run.ep_keys is not None:
+            t = run.t
+            before = np.arange(int(t.max()))[None, :] < t[:, None]
+            seen = ((run.ep_keys[:, : before.shape[1]] == keys[:, None]) & before).any(axis=1)
+            run.ep_keys[np.arange(run.n), t] = keys
+            bonus[seen] = 0.0
+        return bonus
 
     def _forbidden(self, k: int, run: _TaskRun, rows: np.ndarray, keys: np.ndarray) -> np.ndarray:
         """bool [len(rows), n_actions]: the actions seen to step onto a state that completes
