@@ -9,6 +9,7 @@ the map it is.
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Sequence
 
 import numpy as np
@@ -35,6 +36,11 @@ class TruthRecorder(Observer):
         self._index: dict[tuple[int, int], tuple[int, int, int]] | None = None
         self.important: dict[int, tuple[int, int]] = {}
         """S_I index -> (episode_id, t) of its representative observation."""
+        self._running: dict[int, np.ndarray] = {}
+        """task -> int64 [B]: the union of the label masks of each env's episode so far."""
+        self._touched: dict[int, deque[int]] = {}
+        """task -> the number of distinct symbols that held in each of its last 100 ended
+        episodes (``symbols_per_episode``)."""
 
     def _log(self, episodes, steps, labels, positions) -> None:
         masks = np.asarray(labels, dtype=bool).astype(np.int64) @ self._weights
@@ -48,6 +54,17 @@ class TruthRecorder(Observer):
 
     def on_reset(self, task: int, episode_ids: np.ndarray, infos: dict) -> None:
         self._log(episode_ids, 0, infos["labels"], infos["agent_pos"])
+        labels = np.asarray(infos["labels"], dtype=bool)
+        self._running[task] = labels.astype(np.int64) @ self._weights
+
+    @property
+    def symbols_per_episode(self) -> float | None:
+        """The mean number of distinct symbols that held somewhere in an episode, over the last
+        (up to) 100 ended episodes of each task, pooled; None before any ended. An evaluator's
+        view of how widely the agent explores (a learner never sees it): in MiniHack, the
+        objects eaten or kicked in an episode."""
+        counts = [c for d in self._touched.values() for c in d]
+        return float(np.mean(counts)) if counts else None
 
     def on_step(
         self,
@@ -63,12 +80,19 @@ class TruthRecorder(Observer):
         labels = np.asarray(infos["labels"], dtype=bool)
         positions = np.asarray(infos["agent_pos"])
         self._log(episode_ids[going], steps[going], labels[going], positions[going])
+        masks = labels.astype(np.int64) @ self._weights
+        running = self._running.setdefault(task, np.zeros(len(masks), dtype=np.int64))
+        running[going] |= masks[going]
         if ended.any():
             final = infos["final_info"]
             last_labels = np.asarray(final["labels"], dtype=bool)[ended]
             last_pos = np.asarray(final["agent_pos"])[ended]
             self._log(episode_ids[ended], steps[ended], last_labels, last_pos)
             self._log(new_episode_ids[ended], 0, labels[ended], positions[ended])
+            whole = running[ended] | last_labels.astype(np.int64) @ self._weights
+            recent = self._touched.setdefault(task, deque(maxlen=100))
+            recent.extend(int(m).bit_count() for m in whole)
+            running[ended] = masks[ended]
 
     def _lookup(self, episode_id: int, t: int) -> tuple[int, int, int]:
         if self._index is None:
@@ -117,6 +141,7 @@ class TruthRecorder(Observer):
             "symbols": list(self.symbols),
             "log": torch.from_numpy(rows),
             "important": {str(i): [e, t] for i, (e, t) in self.important.items()},
+            "touched": {str(k): list(d) for k, d in self._touched.items()},
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -125,3 +150,8 @@ class TruthRecorder(Observer):
         self._blocks = [state["log"].numpy().astype(np.int64)]
         self._index = None
         self.important = {int(i): (int(e), int(t)) for i, (e, t) in state["important"].items()}
+        # checkpoints written before 2026-12-24 (fifteenth session) keep no such counts
+        self._touched = {
+            int(k): deque(map(int, d), maxlen=100) for k, d in state.get("touched", {}).items()
+        }
+        self._running = {}  # the episodes in progress restart after a checkpoint
