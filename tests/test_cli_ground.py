@@ -105,8 +105,8 @@ def test_tiny_run_writes_its_run_directory(tmp_path, fast_config, monkeypatch):
     records = read_jsonl(out / "metrics.jsonl")
     assert records and all("env_steps" in r and "accuracy" in r for r in records)
     # the evaluator's count of the symbols that held in an episode (TruthRecorder)
-    seen = [r["symbols_per_episode"] for r in records if r["symbols_per_episode"] is not None]
-    assert seen and all(0 <= x <= r["symbols"] for x, r in zip(seen, records, strict=False))
+    seen = [r for r in records if r["symbols_per_episode"] is not None]
+    assert seen and all(0 <= r["symbols_per_episode"] <= r["symbols"] for r in seen)
     from gstlo_cli.ground.labeling import LabelingFunction
 
     LabelingFunction.load(out / "labeling.pt")

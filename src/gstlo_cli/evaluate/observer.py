@@ -42,8 +42,11 @@ class TruthRecorder(Observer):
         """task -> the number of distinct symbols that held in each of its last 100 ended
         episodes (``symbols_per_episode``)."""
 
-    def _log(self, episodes, steps, labels, positions) -> None:
-        masks = np.asarray(labels, dtype=bool).astype(np.int64) @ self._weights
+    def _masks(self, labels) -> np.ndarray:
+        """int64 [B]: each row's label set as a bit mask over ``symbols``."""
+        return np.asarray(labels, dtype=bool).astype(np.int64) @ self._weights
+
+    def _log(self, episodes, steps, masks, positions) -> None:
         block = np.empty((len(masks), 5), dtype=np.int64)
         block[:, 0] = episodes
         block[:, 1] = steps
@@ -53,9 +56,9 @@ class TruthRecorder(Observer):
         self._index = None
 
     def on_reset(self, task: int, episode_ids: np.ndarray, infos: dict) -> None:
-        self._log(episode_ids, 0, infos["labels"], infos["agent_pos"])
-        labels = np.asarray(infos["labels"], dtype=bool)
-        self._running[task] = labels.astype(np.int64) @ self._weights
+        masks = self._masks(infos["labels"])
+        self._log(episode_ids, 0, masks, infos["agent_pos"])
+        self._running[task] = masks
 
     @property
     def symbols_per_episode(self) -> float | None:
@@ -77,19 +80,18 @@ class TruthRecorder(Observer):
     ) -> None:
         ended = np.asarray(ended, dtype=bool)
         going = ~ended
-        labels = np.asarray(infos["labels"], dtype=bool)
+        masks = self._masks(infos["labels"])
         positions = np.asarray(infos["agent_pos"])
-        self._log(episode_ids[going], steps[going], labels[going], positions[going])
-        masks = labels.astype(np.int64) @ self._weights
+        self._log(episode_ids[going], steps[going], masks[going], positions[going])
         running = self._running.setdefault(task, np.zeros(len(masks), dtype=np.int64))
         running[going] |= masks[going]
         if ended.any():
             final = infos["final_info"]
-            last_labels = np.asarray(final["labels"], dtype=bool)[ended]
+            last_masks = self._masks(final["labels"])[ended]
             last_pos = np.asarray(final["agent_pos"])[ended]
-            self._log(episode_ids[ended], steps[ended], last_labels, last_pos)
-            self._log(new_episode_ids[ended], 0, labels[ended], positions[ended])
-            whole = running[ended] | last_labels.astype(np.int64) @ self._weights
+            self._log(episode_ids[ended], steps[ended], last_masks, last_pos)
+            self._log(new_episode_ids[ended], 0, masks[ended], positions[ended])
+            whole = running[ended] | last_masks
             recent = self._touched.setdefault(task, deque(maxlen=100))
             recent.extend(int(m).bit_count() for m in whole)
             running[ended] = masks[ended]

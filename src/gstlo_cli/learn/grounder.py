@@ -212,15 +212,17 @@ class _TaskRun:
 
     def grow(self) -> None:
         length = self.ep_act.shape[1] * 2
-        obs = np.zeros((self.n, length + 1, *self.ep_obs.shape[2:]), dtype=np.uint8)
-        obs[:, : self.ep_obs.shape[1]] = self.ep_obs
-        act = np.zeros((self.n, length), dtype=np.int64)
-        act[:, : self.ep_act.shape[1]] = self.ep_act
-        self.ep_obs, self.ep_act = obs, act
+        self.ep_obs = _widened(self.ep_obs, length + 1)
+        self.ep_act = _widened(self.ep_act, length)
         if self.ep_keys is not None:
-            keys = np.zeros((self.n, length + 1), dtype=np.int64)
-            keys[:, : self.ep_keys.shape[1]] = self.ep_keys
-            self.ep_keys = keys
+            self.ep_keys = _widened(self.ep_keys, length + 1)
+
+
+def _widened(a: np.ndarray, width: int) -> np.ndarray:
+    """``a`` [n, w, ...] copied into zeros [n, width, ...] (``width >= w``)."""
+    out = np.zeros((a.shape[0], width, *a.shape[2:]), dtype=a.dtype)
+    out[:, : a.shape[1]] = a
+    return out
 
 
 class Grounder:
