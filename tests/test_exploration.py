@@ -8,7 +8,13 @@ import numpy as np
 import pytest
 import torch
 
-from gstlo_cli.learn.exploration import PPOConfig, RecurrentPolicy, RecurrentPPO, compute_gae
+from gstlo_cli.learn.exploration import (
+    Demo,
+    PPOConfig,
+    RecurrentPolicy,
+    RecurrentPPO,
+    compute_gae,
+)
 
 N_CELLS = 7
 OBS_SHAPE = (3, N_CELLS, 3)
@@ -302,3 +308,58 @@ def test_the_gru_takes_appendix_e_s_size_for_the_observation():
     assert LearnerConfig.from_toml(config.to_toml()).ppo.hidden_size is None
     with pytest.raises(ConfigError, match="ppo.hidden_size"):
         LearnerConfig.from_dict({"ppo": {"hidden_size": 0}}).validate()
+
+
+def _corridor_demo(first: int = 0) -> "Demo":
+    """One success of the corridor: six steps right from the left end (reward 10)."""
+    env = Corridor(1)
+    obs = [env.obs()[0]]
+    for _ in range(N_CELLS - 1):
+        o, _, _, _ = env.step(np.array([1]))
+        obs.append(o[0])
+    # the last observation is the reset one; the episode's end is the right end
+    obs[-1] = obs[-1].copy()
+    obs[-1][1, :, 0] = 0
+    obs[-1][1, -1, 0] = 255
+    return Demo(np.stack(obs), np.ones(N_CELLS - 1, dtype=np.int64), first, 10.0)
+
+
+def _demo_log_prob(ppo: RecurrentPPO, demo) -> np.ndarray:
+    """log pi of the demo's actions at each of its steps, the episode run from a zero state."""
+    o = torch.as_tensor(demo.obs[:-1][:, None])
+    starts = torch.zeros(o.shape[:2], dtype=torch.bool)
+    with torch.no_grad():
+        logits, _ = ppo.policy.unroll(o, ppo.initial_state(1), starts)
+    lp = torch.log_softmax(logits[:, 0], -1)
+    return lp[torch.arange(len(demo.actions)), torch.as_tensor(demo.actions)].numpy()
+
+
+def test_self_imitation_raises_the_stored_successes_actions_and_only_those_it_may() -> None:
+    """``sil_coef``: an update given a stored success makes its actions likelier at the steps
+    from ``first`` on (the critic starts below the return, so ``max(G - V, 0) > 0``); with
+    ``first`` past the last step, or ``sil_coef = 0``, the demos change nothing."""
+    demo = _corridor_demo()
+    results = {}
+    for coef, first in ((0.0, 0), (1.0, 0), (1.0, N_CELLS - 1)):
+        cfg = PPOConfig(**{**TINY, "sil_coef": coef, "sil_updates": 8, "lr": 1e-3})
+        ppo = RecurrentPPO(OBS_SHAPE, 3, cfg, seed=0)
+        before = _demo_log_prob(ppo, demo)
+        # a rollout with no success: stay put for the whole episode
+        env = Corridor(2, limit=3)
+        obs, hidden, start = env.obs(), ppo.initial_state(2), np.ones(2, dtype=bool)
+        for _ in range(40):
+            _, hidden, extras = ppo.act(obs, hidden, start)
+            taken = np.full(2, 2)
+            nxt, reward, done, _ = env.step(taken)
+            ppo.record(obs, taken, reward, done, np.ones(2, dtype=bool), extras)
+            obs, start = nxt, done
+        stats = ppo.update([demo._replace(first=first)])
+        results[(coef, first)] = (_demo_log_prob(ppo, demo) - before, stats)
+    gain, stats = results[(1.0, 0)]
+    base, plain = results[(0.0, 0)]
+    assert stats["ppo_sil_adv"] > 0 and "ppo_sil_policy_loss" in stats
+    assert "ppo_sil_adv" not in plain
+    assert (gain > base + 0.005).all(), (gain, base)  # every step of the success gained
+    skipped, stats = results[(1.0, N_CELLS - 1)]
+    assert "ppo_sil_adv" not in stats
+    np.testing.assert_allclose(skipped, base, atol=1e-6)  # nothing trained: PPO's change alone

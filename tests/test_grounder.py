@@ -333,6 +333,11 @@ def test_config_round_trip_and_errors(tmp_path):
     with pytest.raises(ConfigError, match="'ppo.novelty_bonus'.*>= 0"):
         LearnerConfig.from_dict({"ppo": {"novelty_bonus": -0.1}})
     assert LearnerConfig.from_dict({"ppo": {"novelty_bonus": 0.05}}).ppo.novelty_bonus == 0.05
+    with pytest.raises(ConfigError, match="'ppo.sil_coef'.*>= 0"):
+        LearnerConfig.from_dict({"ppo": {"sil_coef": -1.0}})
+    with pytest.raises(ConfigError, match="'ppo.sil_episodes'.*>= 1"):
+        LearnerConfig.from_dict({"ppo": {"sil_coef": 0.5, "sil_episodes": 0}})
+    assert LearnerConfig.from_dict({"ppo": {"sil_coef": 0.5}}).ppo.sil_coef == 0.5
 
 
 def test_buffers_are_bounded_by_memory_as_well_as_states(tmp_path):
@@ -833,3 +838,35 @@ def test_episodic_novelty_pays_only_an_observations_first_visit_in_its_episode(t
     every.run(3000)
     assert every.env_steps == g.env_steps
     assert every.losses["ppo_value_loss"] != g.losses["ppo_value_loss"]  # it reaches PPO
+
+
+def _sil_grounder(coef: float) -> Grounder:
+    cfg = small_ppo(small_config())
+    cfg.ppo.sil_coef = coef
+    cfg.ppo.sil_updates = 2
+    return Grounder(TinyLetterVec(8, "a;b", LETTERS), ["a;b"], cfg, seed=0)
+
+
+def test_self_imitation_learns_from_the_tasks_stored_successes_and_resumes_exactly(tmp_path):
+    """``ppo.sil_coef``: PPO's updates also imitate the successes in ``B_P`` (their steps from
+    the last guided stage on), so learning differs from the plain run's; the demos come from
+    what the checkpoint holds, so the resumed run learns what the uninterrupted one learns."""
+    torch.set_num_threads(1)
+    g = _sil_grounder(1.0)
+    g.run(1500)
+    g.restart_episodes()
+    torch.save(g.state_dict(), tmp_path / "ck.pt")
+    g.run(3000)
+    demos = g._sil_demos(0)
+    assert demos and len(demos) == sum(t.task == 0 for t in g.positive)
+    for d in demos:
+        assert 0 <= d.first < len(d.actions) + 1 and d.reward == g.config.success_reward
+    assert g.losses["ppo_sil_adv"] >= 0
+    h = _sil_grounder(1.0)
+    h.load_state_dict(torch.load(tmp_path / "ck.pt", weights_only=True))
+    h.run(3000)
+    assert h.losses == g.losses and h.log == g.log
+    plain = _sil_grounder(0.0)
+    plain.run(3000)
+    assert "ppo_sil_adv" not in plain.losses
+    assert plain.losses["ppo_value_loss"] != g.losses["ppo_value_loss"]

@@ -505,6 +505,11 @@ class LearnerConfig(ConfigFile):
             raise ConfigError("ppo.novelty_bonus", "must be >= 0 (0 turns it off)")
         if not 10 <= self.ppo.novelty_table_bits <= 30:
             raise ConfigError("ppo.novelty_table_bits", "must be in 10..30")
+        if not self.ppo.sil_coef >= 0:
+            raise ConfigError("ppo.sil_coef", "must be >= 0 (0 turns it off)")
+        if not self.ppo.sil_value_coef >= 0:
+            raise ConfigError("ppo.sil_value_coef", "must be >= 0")
+        _positive(self.ppo, "ppo.", ["sil_updates", "sil_episodes"])
 
 
 # -- helpers -------------------------------------------------------------------------------

@@ -46,6 +46,20 @@ Decisions where the paper is vague:
   of raw advantages paid there (docs/benchmarks.md, "Room with raw advantages"). A
   ``RecurrentPPO`` given none normalises.
 
+Self-imitation (``sil_coef``, not in the paper, off by default; Oh et al. 2018, "Self-Imitation
+Learning"). Why: on three of MiniHack's six protocol tasks ``pi_exp`` found at most two successes
+in 2 M steps, and PPO, which learns from each rollout once, did not come back to them. With it,
+``update`` takes ``demos``, the task's stored successes (``Demo``: the observations and actions
+the learner kept in ``B_P``, and the success reward), and after the PPO epochs makes
+``sil_updates`` gradient steps, each on ``sil_episodes`` of them drawn at random (the PPO
+generator, so checkpoints resume it), on ``sil_coef x (-log pi(a_t|s_t) max(G_t - V(s_t), 0) +
+sil_value_coef x 0.5 max(G_t - V(s_t), 0)^2)``. Decisions: each success is re-run whole from a
+zero GRU state (the stored episode is the whole history, so the recurrent state is what it was
+when acting, up to the weights); ``G_t = gamma^(T-1-t) R_F`` is the success reward alone
+(a novelty bonus, which changes as counts grow, is not replayed), so ``V`` that a bonus raised
+imitates less; only the steps from ``Demo.first`` on are trained, the steps ``pi_exp`` took
+(the grounder passes the index after the last guided stage); no prioritised replay.
+
 Speed (the same computation, made cheaper; ``bench/bench_learner.py`` measures it): ``update``
 runs the CNN and the GRU's input projection once per distinct observation of a minibatch, and
 the recurrence through ``_GRUSequence`` (the function of ``nn.GRU`` with a hand-written backward
@@ -122,6 +136,16 @@ class PPOConfig:
     novelty_episodic: bool = False
     """Pay ``novelty_bonus`` only at the first visit of ``o`` in the episode (NovelD's episodic
     restriction, Zhang et al. 2021); ``N(o)`` still counts every visit. False: at every step."""
+    sil_coef: float = 0.0
+    """Weight of self-imitation learning (Oh et al. 2018) on the task's stored successes, added
+    after the PPO epochs of every update (module docstring). Not in the paper (0: off, the
+    paper's PPO alone)."""
+    sil_updates: int = 4
+    """Gradient steps of self-imitation per PPO update (with ``sil_coef`` > 0)."""
+    sil_episodes: int = 4
+    """Stored successes re-run, whole, in each self-imitation step."""
+    sil_value_coef: float = 0.01
+    """Weight of self-imitation's value term ``0.5 max(G - V, 0)^2`` (Oh et al.: 0.01)."""
 
 
 def _layer_init(layer: nn.Linear, std: float) -> nn.Linear:
@@ -343,6 +367,19 @@ def compute_gae(
         last = delta + gamma * gae_lambda * nonterminal[t] * next_active[t] * last
         adv[t] = last
     return adv, adv + values[:-1]
+
+
+class Demo(NamedTuple):
+    """A stored success for self-imitation (``PPOConfig.sil_coef``)."""
+
+    obs: np.ndarray
+    """uint8 [T, H, W, C]: the episode's observations, the final one included."""
+    actions: np.ndarray
+    """int64 [T - 1]: the actions taken."""
+    first: int
+    """The first step trained on (the steps before it were guided)."""
+    reward: float
+    """The success reward received on the last step."""
 
 
 class Rollout(NamedTuple):
@@ -688,8 +725,10 @@ class RecurrentPPO:
         out_v[tt[valid], bb[valid]] = values.cpu().numpy()[valid]
         return out_lp, out_v
 
-    def update(self) -> dict[str, float]:
-        """GAE and PPO epochs over the stored rollout; keeps only its last step afterwards."""
+    def update(self, demos: list[Demo] | None = None) -> dict[str, float]:
+        """GAE and PPO epochs over the stored rollout; keeps only its last step afterwards.
+
+        ``demos``: stored successes for self-imitation (``sil_coef`` > 0; module docstring)."""
         cfg = self.config
         if len(self.store) < 2 or self.store.n_trainable() == 0:
             raise RuntimeError(
@@ -769,10 +808,61 @@ class RecurrentPPO:
         # the success reward and any novelty bonus (LearnerConfig.ppo.novelty_bonus) per step
         out["ppo_reward_mean"] = float(ro.rewards[:-1][act_mask].mean()) if act_mask.any() else 0.0
         out["ppo_episodes_ended"] = float((ro.dones[:-1] & act_mask).sum())
+        if cfg.sil_coef > 0 and demos:
+            out.update(self._self_imitation(demos))
         self.n_updates += 1
         self.store.keep_last()
         self._enc_cache.clear()
         return out
+
+    def _self_imitation(self, demos: list[Demo]) -> dict[str, float]:
+        """``sil_updates`` gradient steps of self-imitation on ``demos`` (module docstring)."""
+        cfg = self.config
+        dev = self.device
+        stats: dict[str, list[float]] = {"sil_policy_loss": [], "sil_value_loss": [], "sil_adv": []}
+        for _ in range(cfg.sil_updates):
+            k = min(cfg.sil_episodes, len(demos))
+            pick = torch.randperm(len(demos), generator=self._gen)[:k].numpy()
+            chosen = [demos[int(i)] for i in pick]
+            lens = np.array([len(d.actions) for d in chosen])
+            length = int(lens.max())
+            steps = np.arange(length)[:, None]
+            # rows past an episode's end repeat its last acted-on observation (masked out)
+            tt = np.minimum(steps, lens[None, :] - 1)
+            flat = np.concatenate([d.obs[: len(d.actions)] for d in chosen])
+            offsets = np.cumsum(lens) - lens
+            uniq_first, inverse = unique_rows(flat)
+            index = torch.as_tensor(inverse[offsets[None, :] + tt], device=dev)
+            x = self.policy.encoder(torch.as_tensor(flat[uniq_first], device=dev))
+            h0 = self.initial_state(k)
+            starts = torch.zeros(length, k, dtype=torch.bool, device=dev)
+            logits, values = self.policy.unroll_embedded(x, h0, starts, index)
+            firsts = np.array([max(0, int(d.first)) for d in chosen])
+            valid = (steps < lens[None, :]) & (steps >= firsts[None, :])
+            if not valid.any():
+                continue
+            rewards = np.array([float(d.reward) for d in chosen])
+            ret = rewards[None, :] * cfg.gamma ** (lens[None, :] - 1 - steps).clip(min=0)
+            actions = np.stack(
+                [d.actions[np.minimum(np.arange(length), n - 1)] for d, n in zip(chosen, lens)],
+                axis=1,
+            )
+            mask = torch.as_tensor(valid, device=dev)
+            log_probs = torch.log_softmax(logits, dim=-1)
+            lp = log_probs.gather(-1, torch.as_tensor(actions, device=dev)[..., None])[..., 0]
+            gap = (torch.as_tensor(ret, dtype=torch.float32, device=dev) - values).clamp(min=0)
+            gap = gap[mask]
+            p_loss = -(lp[mask] * gap.detach()).mean()
+            v_loss = 0.5 * (gap**2).mean()
+            loss = cfg.sil_coef * (p_loss + cfg.sil_value_coef * v_loss)
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.max_grad_norm)
+            self.optimizer.step()
+            stats["sil_policy_loss"].append(float(p_loss.detach()))
+            stats["sil_value_loss"].append(float(v_loss.detach()))
+            stats["sil_adv"].append(float(gap.detach().mean()))
+        return {f"ppo_{k}": float(np.mean(v)) for k, v in stats.items() if v}
 
     # -- checkpoints -------------------------------------------------------------------------
 

@@ -98,6 +98,9 @@ Decisions where the paper is vague are documented on ``LearnerConfig`` fields an
   default) pays it only at an observation's first visit in the episode (NovelD's episodic
   restriction): going back and forth earns nothing, covering the map (and, after a meal or a
   kick, covering it again in its changed state) does.
+- Self-imitation (``ppo.sil_coef``, not in the paper, 0 by default; ``learn.exploration``'s
+  docstring): every PPO update of task ``k`` also imitates task ``k``'s stored successes where
+  their return beats the critic (``_sil_demos``). It reads ``B_P``, what the learner kept.
 - Speed: per-step arrival detection, FF guidance and the FF targets read ``f_theta`` and
   ``F_theta`` through per-observation caches, emptied when those networks change and by
   ``restart_episodes`` / ``load_state_dict`` (so a resumed run recomputes what an uninterrupted
@@ -814,7 +817,24 @@ class Grounder:
         self.env_steps += n
         self._since_metrics += n
         if ppo is not None and ppo.ready():
-            self._losses.update(ppo.update())
+            demos = self._sil_demos(k) if cfg.ppo.sil_coef > 0 else None
+            self._losses.update(ppo.update(demos))
+
+    def _sil_demos(self, k: int) -> list:
+        """Task ``k``'s successes in ``B_P`` for ``pi_exp``'s self-imitation (``ppo.sil_coef``):
+        those that were rewarded (at a reopened node, the ``novel`` ones), each trained from the
+        step after its last guided stage (its path's last arrival, or the start at ``v0``)."""
+        from gstlo_cli.learn.exploration import Demo
+
+        reopened = self.rebuilt[k].reopened
+        out = []
+        for traj in self.positive:
+            if traj.task != k or len(traj.actions) < 1 or (traj.node in reopened and not traj.novel):
+                continue
+            stages = traj.stage_indices
+            first = max(0, int(traj.cond_index), int(stages.max()) if stages.size else 0)
+            out.append(Demo(traj.obs, traj.actions, first, self.config.success_reward))
+        return out
 
     def _novelty(self, k: int, reached: np.ndarray, run: _TaskRun | None = None) -> np.ndarray:
         """float [n]: ``ppo.novelty_bonus / sqrt(N)`` for each row's reached observation, its
