@@ -310,7 +310,7 @@ def test_the_gru_takes_appendix_e_s_size_for_the_observation():
         LearnerConfig.from_dict({"ppo": {"hidden_size": 0}}).validate()
 
 
-def _corridor_demo(first: int = 0) -> "Demo":
+def _corridor_demo(first: int = 0) -> Demo:
     """One success of the corridor: six steps right from the left end (reward 10)."""
     env = Corridor(1)
     obs = [env.obs()[0]]

@@ -843,10 +843,9 @@ class RecurrentPPO:
                 continue
             rewards = np.array([float(d.reward) for d in chosen])
             ret = rewards[None, :] * cfg.gamma ** (lens[None, :] - 1 - steps).clip(min=0)
-            actions = np.stack(
-                [d.actions[np.minimum(np.arange(length), n - 1)] for d, n in zip(chosen, lens)],
-                axis=1,
-            )
+            pad = np.arange(length)
+            acted = [d.actions[np.minimum(pad, n - 1)] for d, n in zip(chosen, lens, strict=True)]
+            actions = np.stack(acted, axis=1)
             mask = torch.as_tensor(valid, device=dev)
             log_probs = torch.log_softmax(logits, dim=-1)
             lp = log_probs.gather(-1, torch.as_tensor(actions, device=dev)[..., None])[..., 0]

@@ -829,7 +829,8 @@ class Grounder:
         reopened = self.rebuilt[k].reopened
         out = []
         for traj in self.positive:
-            if traj.task != k or len(traj.actions) < 1 or (traj.node in reopened and not traj.novel):
+            unpaid = traj.node in reopened and not traj.novel
+            if traj.task != k or len(traj.actions) < 1 or unpaid:
                 continue
             stages = traj.stage_indices
             first = max(0, int(traj.cond_index), int(stages.max()) if stages.size else 0)
