@@ -244,22 +244,30 @@ def test_grounds_a_then_b_on_tiny_world():
     assert len(rec.found) == len(g.S_I)
 
 
-def resumed_equals_uninterrupted(path, at: int, until: int, **kw) -> Grounder:
-    """Run a grounder to ``at`` steps, checkpoint it (weights only) and run on to ``until``; a
-    fresh grounder loaded from the checkpoint and run to ``until`` must have learned the same.
-    Returns the uninterrupted one."""
+def checkpoint_and_resume(make, path, at: int, until: int) -> tuple[Grounder, Grounder]:
+    """Run ``make()`` to ``at`` steps, checkpoint it (weights only) and run it on to ``until``;
+    load a fresh ``make()`` from the checkpoint and run it to ``until``. Asserts that both logged
+    and lost the same; returns (uninterrupted, resumed)."""
     torch.set_num_threads(1)
-    g = make_grounder(**kw)
+    g = make()
     g.run(at)
     g.restart_episodes()
     torch.save(g.state_dict(), path)
     g.run(until)
-    h = make_grounder(**kw)
+    h = make()
     h.load_state_dict(torch.load(path, weights_only=True))
     h.run(until)
-    assert h.env_steps == g.env_steps
     assert h.log == g.log
     assert h.losses == g.losses
+    return g, h
+
+
+def resumed_equals_uninterrupted(path, at: int, until: int, **kw) -> Grounder:
+    """Run a grounder to ``at`` steps, checkpoint it (weights only) and run on to ``until``; a
+    fresh grounder loaded from the checkpoint and run to ``until`` must have learned the same.
+    Returns the uninterrupted one."""
+    g, h = checkpoint_and_resume(lambda: make_grounder(**kw), path, at, until)
+    assert h.env_steps == g.env_steps
     assert [s.obs.tobytes() for s in h.S_I] == [s.obs.tobytes() for s in g.S_I]
     assert [(p.obs.tobytes(), p.episode_id, p.may_be) for p in h.kept] == [
         (p.obs.tobytes(), p.episode_id, p.may_be) for p in g.kept
@@ -789,18 +797,9 @@ def test_novelty_bonus_is_beta_over_the_root_of_each_observations_visits():
 def test_novelty_bonus_changes_pi_exps_learning_and_resumes_exactly(tmp_path):
     """Every reached observation is counted once per step, the counts travel in checkpoints,
     and the resumed run learns what the uninterrupted one learns; the bonus reaches PPO."""
-    torch.set_num_threads(1)
-    g = _novelty_grounder(0.5)
-    g.run(1500)
-    g.restart_episodes()
-    torch.save(g.state_dict(), tmp_path / "ck.pt")
-    g.run(3000)
+    g, h = checkpoint_and_resume(lambda: _novelty_grounder(0.5), tmp_path / "ck.pt", 1500, 3000)
     assert int(g._visits[0].sum()) == g.env_steps
-    h = _novelty_grounder(0.5)
-    h.load_state_dict(torch.load(tmp_path / "ck.pt", weights_only=True))
-    h.run(3000)
     np.testing.assert_array_equal(h._visits[0], g._visits[0])
-    assert h.losses == g.losses and h.log == g.log
     plain = _novelty_grounder(0.0)
     plain.run(3000)
     assert plain.env_steps == g.env_steps
@@ -825,15 +824,9 @@ def test_episodic_novelty_pays_only_an_observations_first_visit_in_its_episode(t
     again = g._novelty(0, both, run)
     assert again[1] == 0.0 and again[0] == 0.0
     assert int(g._visits[0][obs_keys(other[1:2]) & 4095][0]) == 2  # counted both times
-    g = _novelty_grounder(0.5, episodic=True)
-    g.run(1500)
-    g.restart_episodes()
-    torch.save(g.state_dict(), tmp_path / "ck.pt")
-    g.run(3000)
-    h = _novelty_grounder(0.5, episodic=True)
-    h.load_state_dict(torch.load(tmp_path / "ck.pt", weights_only=True))
-    h.run(3000)
-    assert h.losses == g.losses and h.log == g.log
+    g, _ = checkpoint_and_resume(
+        lambda: _novelty_grounder(0.5, episodic=True), tmp_path / "ck.pt", 1500, 3000
+    )
     every = _novelty_grounder(0.5)
     every.run(3000)
     assert every.env_steps == g.env_steps
@@ -851,21 +844,12 @@ def test_self_imitation_learns_from_the_tasks_stored_successes_and_resumes_exact
     """``ppo.sil_coef``: PPO's updates also imitate the successes in ``B_P`` (their steps from
     the last guided stage on), so learning differs from the plain run's; the demos come from
     what the checkpoint holds, so the resumed run learns what the uninterrupted one learns."""
-    torch.set_num_threads(1)
-    g = _sil_grounder(1.0)
-    g.run(1500)
-    g.restart_episodes()
-    torch.save(g.state_dict(), tmp_path / "ck.pt")
-    g.run(3000)
+    g, _ = checkpoint_and_resume(lambda: _sil_grounder(1.0), tmp_path / "ck.pt", 1500, 3000)
     demos = g._sil_demos(0)
     assert demos and len(demos) == sum(t.task == 0 for t in g.positive)
     for d in demos:
         assert 0 <= d.first < len(d.actions) + 1 and d.reward == g.config.success_reward
     assert g.losses["ppo_sil_adv"] >= 0
-    h = _sil_grounder(1.0)
-    h.load_state_dict(torch.load(tmp_path / "ck.pt", weights_only=True))
-    h.run(3000)
-    assert h.losses == g.losses and h.log == g.log
     plain = _sil_grounder(0.0)
     plain.run(3000)
     assert "ppo_sil_adv" not in plain.losses
