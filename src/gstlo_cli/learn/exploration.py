@@ -825,27 +825,24 @@ class RecurrentPPO:
             pick = torch.randperm(len(demos), generator=self._gen)[:k].numpy()
             chosen = [demos[int(i)] for i in pick]
             lens = np.array([len(d.actions) for d in chosen])
-            length = int(lens.max())
-            steps = np.arange(length)[:, None]
-            # rows past an episode's end repeat its last acted-on observation (masked out)
-            tt = np.minimum(steps, lens[None, :] - 1)
-            flat = np.concatenate([d.obs[: len(d.actions)] for d in chosen])
             offsets = np.cumsum(lens) - lens
-            uniq_first, inverse = unique_rows(flat)
-            index = torch.as_tensor(inverse[offsets[None, :] + tt], device=dev)
-            x = self.policy.encoder(torch.as_tensor(flat[uniq_first], device=dev))
-            h0 = self.initial_state(k)
-            starts = torch.zeros(length, k, dtype=torch.bool, device=dev)
-            logits, values = self.policy.unroll_embedded(x, h0, starts, index)
+            # the demos' rows of their concatenation [L, k]; rows past an episode's end
+            # repeat its last acted-on row (masked out)
+            rows, _, in_episode = self._chunk_index(np.arange(k), offsets, lens)
+            steps = rows - offsets[None, :]
             firsts = np.array([max(0, int(d.first)) for d in chosen])
-            valid = (steps < lens[None, :]) & (steps >= firsts[None, :])
+            valid = in_episode & (steps >= firsts[None, :])
             if not valid.any():
                 continue
+            flat = np.concatenate([d.obs[: len(d.actions)] for d in chosen])
+            uniq_first, inverse = unique_rows(flat)
+            index = torch.as_tensor(inverse[rows], device=dev)
+            x = self.policy.encoder(torch.as_tensor(flat[uniq_first], device=dev))
+            starts = torch.zeros(rows.shape, dtype=torch.bool, device=dev)
+            logits, values = self.policy.unroll_embedded(x, self.initial_state(k), starts, index)
             rewards = np.array([float(d.reward) for d in chosen])
-            ret = rewards[None, :] * cfg.gamma ** (lens[None, :] - 1 - steps).clip(min=0)
-            pad = np.arange(length)
-            acted = [d.actions[np.minimum(pad, n - 1)] for d, n in zip(chosen, lens, strict=True)]
-            actions = np.stack(acted, axis=1)
+            ret = rewards[None, :] * cfg.gamma ** (lens[None, :] - 1 - steps)
+            actions = np.concatenate([d.actions for d in chosen])[rows]
             mask = torch.as_tensor(valid, device=dev)
             log_probs = torch.log_softmax(logits, dim=-1)
             lp = log_probs.gather(-1, torch.as_tensor(actions, device=dev)[..., None])[..., 0]
