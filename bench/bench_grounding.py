@@ -186,6 +186,11 @@ def panels_at_budget(out: Path) -> dict:
             "accuracy_rebuilt_mean_at_budget": (stats.get("accuracy_rebuilt") or {})
             .get(last, {})
             .get("mean"),
+            # each state judged by the step it was taken from alone, not by its image too
+            # (TruthRecorder.labels_by_image; lower in MiniHack only)
+            "accuracy_at_step_mean_at_budget": (stats.get("accuracy_at_step") or {})
+            .get(last, {})
+            .get("mean"),
             "naming_accuracy_mean_at_budget": stats["naming_accuracy"][last]["mean"],
             # the naming accuracy perfect runs of these tasks would score (matching.naming_ceiling)
             "naming_ceiling_mean": stats.get("naming_ceiling"),

@@ -203,7 +203,14 @@ def test_a_search_starts_from_the_last_map_and_keeps_its_claims():
 
 
 runner = CliRunner()
-JUDGED = {"accuracy", "naming_accuracy", "proven_states", "agreement_states", "named"} | {
+JUDGED = {
+    "accuracy",
+    "accuracy_at_step",
+    "naming_accuracy",
+    "proven_states",
+    "agreement_states",
+    "named",
+} | {
     "labelings_fitting",
     "wall_seconds",
 }

@@ -104,6 +104,10 @@ def test_tiny_run_writes_its_run_directory(tmp_path, fast_config, monkeypatch):
         assert (out / name).is_file(), name
     records = read_jsonl(out / "metrics.jsonl")
     assert records and all("env_steps" in r and "accuracy" in r for r in records)
+    # Letter World's images have one label set each: judging a state by its image (the
+    # evaluator's accuracy) and by the step it was taken from alone agree
+    assert all(r["accuracy_at_step"] == r["accuracy"] for r in records)
+    assert summary["accuracy_at_step"] == summary["accuracy"]
     # the evaluator's count of the symbols that held in an episode (TruthRecorder)
     seen = [r for r in records if r["symbols_per_episode"] is not None]
     assert seen and all(0 <= r["symbols_per_episode"] <= r["symbols"] for r in seen)

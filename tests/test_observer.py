@@ -63,3 +63,46 @@ def test_symbols_per_episode_counts_the_distinct_symbols_of_each_ended_episode()
             _info([[1, 1, 1], [1, 1, 1]], final_labels=[[1, 1, 1], [1, 1, 1]]),
         )
     assert r.symbols_per_episode == 3.0
+
+
+def test_labels_by_image_joins_the_labels_of_every_stored_step_that_shows_the_image():
+    from gstlo_cli.learn.buffers import Trajectory
+
+    # Two episodes of three states over 2 x 2 images. Episode 0: the hero steps on the orange
+    # (state 1, no label yet), eats it (state 2, the same image, "o" holds). Episode 1 shows the
+    # image of state 1 once more without eating, and one image of its own where "m" holds.
+    on_orange = np.full((2, 2, 3), 7, dtype=np.uint8)
+    start = np.zeros((2, 2, 3), dtype=np.uint8)
+    other = np.full((2, 2, 3), 9, dtype=np.uint8)
+    r = TruthRecorder(("o", "m"))
+    r.on_reset(0, np.array([0, 1]), _info([[0, 0], [0, 0]]))
+    no = np.zeros(2, dtype=bool)
+    r.on_step(
+        0, np.array([0, 1]), np.array([1, 1]), no, np.array([-1, -1]), _info([[0, 0], [0, 0]])
+    )
+    r.on_step(
+        0, np.array([0, 1]), np.array([2, 2]), no, np.array([-1, -1]), _info([[1, 0], [0, 1]])
+    )
+    trajs = [
+        Trajectory(
+            np.stack([start, on_orange, on_orange]), np.zeros(2, np.int64), True, 0, "v0", -1, 0
+        ),
+        Trajectory(
+            np.stack([start, on_orange, other]), np.zeros(2, np.int64), False, 0, "v0", -1, 1
+        ),
+    ]
+    assert r.labels_at(0, 1) == frozenset()  # the step alone: no symbol
+    unseen = np.full((2, 2, 3), 200, dtype=np.uint8)
+    got = r.labels_by_image(trajs, [on_orange, start, other, unseen])
+    assert got == [frozenset({"o"}), frozenset(), frozenset({"m"}), frozenset()]
+    # one pixel off is another image
+    near = on_orange.copy()
+    near[0, 0, 0] += 1
+    assert r.labels_by_image(trajs, [near]) == [frozenset()]
+    # the vectorised lookup agrees with labels_at, and is 0 where nothing is recorded
+    masks = r.masks_at(np.array([0, 0, 1, 1, 5]), np.array([2, 1, 2, 0, 0]))
+    assert masks.tolist() == [1, 0, 2, 0, 0]
+    # the keys a caller caches are used as given
+    fake = {0: np.array([1, 2, 3]), 1: np.array([4, 5, 6])}
+    assert r.labels_by_image(trajs, [on_orange], lambda tr: fake[tr.episode_id]) == [frozenset()]
+    assert r.labels_by_image([], [on_orange]) == [frozenset()]

@@ -177,7 +177,14 @@ FAST = (
     "[ff]\nupdates_per_round = 2\nbatch_size = 64\n"
 )
 # Metrics that end states change (the rest is the learner's and must not change).
-JUDGED = {"accuracy", "naming_accuracy", "proven_states", "labelings_fitting", "named"} | {
+JUDGED = {
+    "accuracy",
+    "accuracy_at_step",
+    "naming_accuracy",
+    "proven_states",
+    "labelings_fitting",
+    "named",
+} | {
     "wall_seconds",
     "agreement_states",
 }

@@ -273,6 +273,7 @@ def _json_summary(summary: dict[str, Any]) -> dict[str, Any]:
     keys = (
         "accuracy",
         "accuracy_rebuilt",
+        "accuracy_at_step",
         "naming_accuracy",
         "naming_ceiling",
         "consistency",
@@ -383,6 +384,13 @@ def _print_result(session, summary: dict[str, Any]) -> None:
         f"env steps {summary['env_steps']:,}  wall {summary['wall_seconds']:.0f} s  "
         f"run {summary['run_dir']}"
     )
+    at_step = summary.get("accuracy_at_step")
+    if at_step is not None and at_step != summary["accuracy"]:
+        console.print(
+            f"accuracy {at_step:.2f} with each important state judged by the labels of the step "
+            "it was taken from alone (the accuracy above also counts every stored step that "
+            "shows the same image)"
+        )
     if erased:
         console.print(
             f"no labeling fits every important state: each fitting one reads {erased} of them "

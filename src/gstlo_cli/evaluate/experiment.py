@@ -44,10 +44,11 @@ from typing import Any
 
 import numpy as np
 
-METRICS = ("accuracy", "accuracy_rebuilt", "naming_accuracy", "success_rate")
+METRICS = ("accuracy", "accuracy_rebuilt", "naming_accuracy", "success_rate", "accuracy_at_step")
 METRIC_TITLES = {
     "accuracy": "grounding accuracy",
     "accuracy_rebuilt": "grounding accuracy, rebuilt FSMs only",
+    "accuracy_at_step": "grounding accuracy, each state by its own step",
     "naming_accuracy": "naming accuracy",
     "success_rate": "success rate",
 }

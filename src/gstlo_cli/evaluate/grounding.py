@@ -120,6 +120,8 @@ class Session:
         self._matching_cache: tuple[Any, Any] | None = None
         self._naming_ceiling: float | None = None
         self._ends: list[Any] = []
+        self._obs_keys: dict[int, np.ndarray] = {}
+        """episode id -> ``obs_keys`` of its stored observations (``_same_image``'s cache)."""
 
     def close(self) -> None:
         for env in self.vec_envs:
@@ -217,6 +219,20 @@ class Session:
         except KeyError:  # an episode the evaluator no longer holds (an older checkpoint)
             return frozenset()
 
+    def _same_image(self, obs: Sequence[np.ndarray]) -> list[frozenset[str]]:
+        """``TruthRecorder.labels_by_image`` of ``obs`` over the stored trajectories (B_P, B_N
+        and the reserve of successes), with their observations' keys cached by episode."""
+        from gstlo_cli.learn.grounder import obs_keys
+
+        g = self.grounder
+        stored = (*g.positive, *g.negative, *getattr(g, "reserve", ()))
+        cache = {tr.episode_id: self._obs_keys.get(tr.episode_id) for tr in stored}
+        for tr in stored:
+            if cache[tr.episode_id] is None:
+                cache[tr.episode_id] = obs_keys(tr.obs)
+        self._obs_keys = cache
+        return self.recorder.labels_by_image(stored, obs, lambda tr: cache[tr.episode_id])
+
     def _trajectories_per_task(self, fn, limit: int = 200) -> list[list[tuple]]:
         """Stored trajectories as (important states per step, success bit), per task: the
         latest ``limit`` successes and the latest ``limit`` failures of each (successes are
@@ -279,6 +295,11 @@ class Session:
         ends = self.proven_states()
         n = len(g.S_I)
         truth |= {n + j: self._truth_of_proven(e) for j, e in enumerate(ends)}
+        # ``truth``: the labels of the step each state was taken from, and of every stored step
+        # that shows the same image (``_same_image``); ``at_step``: the first alone.
+        at_step = dict(truth)
+        seen = self._same_image([s.obs for s in g.S_I] + [e.obs for e in ends])
+        truth = {i: truth[i] | seen[i] for i in truth}
         consistency = None
         if full and (matching.fits or ends):
             probe = self.labeling_function(
@@ -299,6 +320,7 @@ class Session:
         accuracy = grounding_accuracy(all_symbols, list(truth.values()))
         # The same without proven states: the important states of the rebuilt FSMs (the paper's).
         rebuilt_accuracy = grounding_accuracy(all_symbols, [truth[i] for i in range(n)])
+        step_accuracy = grounding_accuracy(all_symbols, list(at_step.values()))
         naming = naming_accuracy(matching, truth) if matching.fits else 0.0
         named = matching.named()
         result: dict[str, Any] = {
@@ -306,6 +328,7 @@ class Session:
             "episodes": g.episodes,
             "accuracy": accuracy,
             "accuracy_rebuilt": rebuilt_accuracy,
+            "accuracy_at_step": step_accuracy,
             "naming_accuracy": naming,
             "success_rate": g.success_rate,
             "symbols_per_episode": self.recorder.symbols_per_episode,
@@ -336,6 +359,7 @@ class Session:
                 "index": i,
                 "kind": "S_I" if i < n else ends[i - n].kind,
                 "symbols_true": sorted(truth[i]),
+                "symbols_at_step": sorted(at_step[i]),
                 "position": self._where(i, ends),
                 "where": self._describe(self._where(i, ends)),
                 "named_as": (best or {}).get(i),
@@ -516,6 +540,7 @@ _METRIC_KEYS = (
     "episodes",
     "accuracy",
     "accuracy_rebuilt",
+    "accuracy_at_step",
     "naming_accuracy",
     "success_rate",
     "symbols_per_episode",

@@ -10,11 +10,12 @@ the map it is.
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 
-from gstlo_cli.learn.grounder import Observer
+from gstlo_cli.learn.grounder import Observer, obs_keys
 
 
 class TruthRecorder(Observer):
@@ -34,6 +35,8 @@ class TruthRecorder(Observer):
         # indexed lazily when the evaluator asks.
         self._blocks: list[np.ndarray] = []
         self._index: dict[tuple[int, int], tuple[int, int, int]] | None = None
+        self._sorted: tuple[np.ndarray, np.ndarray] | None = None
+        """(sorted ``episode << 20 | t`` keys, their label masks): ``masks_at``'s index."""
         self.important: dict[int, tuple[int, int]] = {}
         """S_I index -> (episode_id, t) of its representative observation."""
         self._running: dict[int, np.ndarray] = {}
@@ -54,6 +57,7 @@ class TruthRecorder(Observer):
         block[:, 3:] = np.asarray(positions, dtype=np.int64).reshape(len(masks), 2)
         self._blocks.append(block)
         self._index = None
+        self._sorted = None
 
     def on_reset(self, task: int, episode_ids: np.ndarray, infos: dict) -> None:
         masks = self._masks(infos["labels"])
@@ -108,8 +112,62 @@ class TruthRecorder(Observer):
     # -- what the evaluator asks -------------------------------------------------------------
 
     def labels_at(self, episode_id: int, t: int) -> frozenset[str]:
-        mask = self._lookup(episode_id, t)[0]
-        return frozenset(s for j, s in enumerate(self.symbols) if mask >> j & 1)
+        return self.symbols_of(self._lookup(episode_id, t)[0])
+
+    def symbols_of(self, mask: int) -> frozenset[str]:
+        """The symbols of a label mask."""
+        return frozenset(s for j, s in enumerate(self.symbols) if int(mask) >> j & 1)
+
+    def masks_at(self, episode_ids: np.ndarray, ts: np.ndarray) -> np.ndarray:
+        """int64 [N]: the label mask of state ``ts[i]`` of episode ``episode_ids[i]``, 0 where
+        none is recorded (vectorised ``labels_at``; states ``t < 2 ** 20``)."""
+        if self._sorted is None:
+            rows = np.concatenate(self._blocks) if self._blocks else np.zeros((0, 5), np.int64)
+            keys = rows[:, 0] << 20 | rows[:, 1]
+            order = np.argsort(keys, kind="stable")
+            self._sorted = (keys[order], rows[order, 2])
+        keys, masks = self._sorted
+        want = np.asarray(episode_ids, dtype=np.int64) << 20 | np.asarray(ts, dtype=np.int64)
+        if not len(keys):
+            return np.zeros(len(want), dtype=np.int64)
+        at = np.minimum(np.searchsorted(keys, want), len(keys) - 1)
+        return np.where(keys[at] == want, masks[at], 0)
+
+    def labels_by_image(
+        self,
+        trajectories: Sequence[Any],
+        images: Sequence[np.ndarray],
+        keys_of: Callable[[Any], np.ndarray] | None = None,
+    ) -> list[frozenset[str]]:
+        """For each of ``images``: the symbols that truly hold at some state of
+        ``trajectories`` (``learn.buffers.Trajectory``: ``obs``, ``episode_id``) whose
+        observation is that image, byte for byte (by ``learn.grounder.obs_keys``; ``keys_of``
+        gives a trajectory's, cached by the caller).
+
+        Why (2026-12-25): an important state is an observation, and the true labels are the
+        environment's at a step. Where one image shows steps with other labels, judging a state
+        by the step it was taken from alone undercounts: in MiniHack the hero's tile hides its
+        cell, so the hero standing on an uneaten orange and the hero that has just eaten it are
+        one image, and a state taken the step before the meal was judged no symbol, although
+        ``orange`` holds at that very image (the evaluator's own ``enumerate_states`` labels it
+        so too). Where every image has one label set (Letter World, Room) this adds nothing;
+        with observation noise no image repeats, and it adds nothing either."""
+        if not len(trajectories) or not len(images):
+            return [frozenset() for _ in images]
+        keys = np.concatenate([keys_of(tr) if keys_of else obs_keys(tr.obs) for tr in trajectories])
+        ids = np.concatenate([np.full(len(tr.obs), tr.episode_id) for tr in trajectories])
+        ts = np.concatenate([np.arange(len(tr.obs)) for tr in trajectories])
+        masks = self.masks_at(ids, ts)
+        order = np.argsort(keys, kind="stable")
+        keys, masks = keys[order], masks[order]
+        unique, starts = np.unique(keys, return_index=True)
+        union = np.bitwise_or.reduceat(masks, starts)
+        want = obs_keys(np.stack(list(images)))
+        at = np.minimum(np.searchsorted(unique, want), len(unique) - 1)
+        return [
+            self.symbols_of(union[a]) if unique[a] == w else frozenset()
+            for a, w in zip(at, want, strict=True)
+        ]
 
     def position_at(self, episode_id: int, t: int) -> tuple[int, int]:
         _, row, col = self._lookup(episode_id, t)
@@ -133,6 +191,7 @@ class TruthRecorder(Observer):
         mask = np.isin(rows[:, 0], np.fromiter(keep, dtype=np.int64, count=len(keep)))
         self._blocks = [rows[mask]]
         self._index = None
+        self._sorted = None
 
     def state_dict(self) -> dict:
         """The log (call :meth:`keep_only` first to bound it) and the important states."""
@@ -151,6 +210,7 @@ class TruthRecorder(Observer):
             raise ValueError("the checkpoint's evaluator record has other symbols")
         self._blocks = [state["log"].numpy().astype(np.int64)]
         self._index = None
+        self._sorted = None
         self.important = {int(i): (int(e), int(t)) for i, (e, t) in state["important"].items()}
         # checkpoints written before 2026-12-24 (fifteenth session) keep no such counts
         self._touched = {
