@@ -833,6 +833,34 @@ def test_episodic_novelty_pays_only_an_observations_first_visit_in_its_episode(t
     assert every.losses["ppo_value_loss"] != g.losses["ppo_value_loss"]  # it reaches PPO
 
 
+def test_noveld_pays_the_novelty_of_the_view_reached_less_alpha_times_that_of_the_view_left():
+    """``ppo.novelty_alpha``: ``beta max(N(o')^-1/2 - alpha N(o)^-1/2, 0)``, ``N(o)`` of the
+    view each row stepped from, read before the step's visits are counted (1 if never)."""
+    g = _novelty_grounder(0.5)
+    g.config.ppo.novelty_alpha = 0.5
+    g._reset_all()
+    run = g._runs[0]
+    start = run.obs[0].copy()
+    run.obs[:] = start  # every row steps from the start view, counted 0 times (read as 1)
+    views = cell_views(g.envs[0], (1, 1), (3, 3))
+    reached = np.stack([views[1]] + [start] * (run.n - 1))
+    got = g._novelty(0, reached, run)
+    # row 0 reaches a view counted once now; the others the start view, counted n - 1 times
+    np.testing.assert_allclose(got[0], 0.5 - 0.25)
+    np.testing.assert_allclose(got[1:], max(0.5 / (run.n - 1) ** 0.5 - 0.25, 0.0))
+    # stepping from a view seen n - 1 times into one seen twice pays more than the reverse
+    run.obs[:] = start
+    again = g._novelty(0, reached, run)
+    np.testing.assert_allclose(again[0], 0.5 / 2**0.5 - 0.25 / (run.n - 1) ** 0.5)
+    run.obs[:] = views[1]
+    back = g._novelty(0, np.stack([start] * run.n), run)
+    np.testing.assert_allclose(back, max(0.5 / (3 * run.n - 2) ** 0.5 - 0.25 / 2**0.5, 0.0))
+    from gstlo_cli.learn.config import ConfigError
+
+    with pytest.raises(ConfigError, match="'ppo.novelty_alpha'"):
+        LearnerConfig.from_dict({"ppo": {"novelty_alpha": 1.5}})
+
+
 def _sil_grounder(coef: float) -> Grounder:
     cfg = small_ppo(small_config())
     cfg.ppo.sil_coef = coef

@@ -503,6 +503,8 @@ class LearnerConfig(ConfigFile):
             raise ConfigError("ppo.hidden_size", "must be >= 1 or none")
         if not self.ppo.novelty_bonus >= 0:
             raise ConfigError("ppo.novelty_bonus", "must be >= 0 (0 turns it off)")
+        if not 0 <= self.ppo.novelty_alpha <= 1:
+            raise ConfigError("ppo.novelty_alpha", "must be in 0..1 (0: the plain count bonus)")
         if not 10 <= self.ppo.novelty_table_bits <= 30:
             raise ConfigError("ppo.novelty_table_bits", "must be in 10..30")
         if not self.ppo.sil_coef >= 0:

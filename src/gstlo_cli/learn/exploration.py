@@ -136,6 +136,12 @@ class PPOConfig:
     novelty_episodic: bool = False
     """Pay ``novelty_bonus`` only at the first visit of ``o`` in the episode (NovelD's episodic
     restriction, Zhang et al. 2021); ``N(o)`` still counts every visit. False: at every step."""
+    novelty_alpha: float = 0.0
+    """NovelD's novelty difference (Zhang et al. 2021) for ``novelty_bonus``: the bonus of a
+    step from ``o`` to ``o'`` becomes ``beta max(N(o')^-1/2 - alpha N(o)^-1/2, 0)``, so it pays
+    for stepping into what is rarer than where the step began, not for lingering among rare
+    views (NovelD's 0.5; 0: the plain count bonus). ``N(o)`` is read before this step's visits
+    are counted, and 1 for a view never counted (an episode's first)."""
     sil_coef: float = 0.0
     """Weight of self-imitation learning (Oh et al. 2018) on the task's stored successes, added
     after the PPO epochs of every update (module docstring). Not in the paper (0: off, the

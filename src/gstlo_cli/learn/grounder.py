@@ -97,7 +97,10 @@ Decisions where the paper is vague are documented on ``LearnerConfig`` fields an
   is new and the bonus is ``beta`` at every step: no lead. ``ppo.novelty_episodic`` (off by
   default) pays it only at an observation's first visit in the episode (NovelD's episodic
   restriction): going back and forth earns nothing, covering the map (and, after a meal or a
-  kick, covering it again in its changed state) does.
+  kick, covering it again in its changed state) does. ``ppo.novelty_alpha`` (0 by default)
+  pays NovelD's novelty difference, ``beta max(N(o')^-1/2 - alpha N(o)^-1/2, 0)``: in MiniHack
+  the step that leaves a cell whose food was just eaten, or kicks a stone, steps into a map
+  rarer than the one it left, while wandering a map already changed pays little.
 - Self-imitation (``ppo.sil_coef``, not in the paper, 0 by default; ``learn.exploration``'s
   docstring): every PPO update of task ``k`` also imitates task ``k``'s stored successes where
   their return beats the critic (``_sil_demos``). It reads ``B_P``, what the learner kept.
@@ -839,14 +842,22 @@ class Grounder:
 
     def _novelty(self, k: int, reached: np.ndarray, run: _TaskRun | None = None) -> np.ndarray:
         """float [n]: ``ppo.novelty_bonus / sqrt(N)`` for each row's reached observation, its
-        visit count ``N`` in task ``k`` taken after counting this step's visits. With
+        visit count ``N`` in task ``k`` taken after counting this step's visits; with
+        ``ppo.novelty_alpha`` and ``run`` (whose ``obs`` are where this step began), less
+        ``alpha`` times the same of ``run.obs`` before the count, at least 0 (NovelD). With
         ``ppo.novelty_episodic`` and ``run`` (whose ``t`` indexes this step's observation), 0 for
         the rows that saw the observation before in their episode."""
         visits = self._visits[k]
         keys = obs_keys(reached)
         slots = keys & (len(visits) - 1)
+        alpha = self.config.ppo.novelty_alpha
+        if alpha > 0 and run is not None:  # NovelD: N(o) of where the step began, read first
+            began = visits[obs_keys(run.obs) & (len(visits) - 1)]
         np.add.at(visits, slots, 1)
         bonus = self.config.ppo.novelty_bonus / np.sqrt(visits[slots].astype(np.float64))
+        if alpha > 0 and run is not None:
+            less = alpha * self.config.ppo.novelty_bonus / np.sqrt(np.maximum(began, 1))
+            bonus = np.maximum(bonus - less, 0.0)
         if run is not None and run.ep_keys is not None:
             t = run.t
             before = np.arange(int(t.max()))[None, :] < t[:, None]
