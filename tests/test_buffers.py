@@ -105,7 +105,17 @@ def test_packed_state_keeps_every_field_through_a_checkpoint(tmp_path):
         assert a.to_dict().keys() == b.to_dict().keys()
         for key, value in a.to_dict().items():
             assert np.array_equal(value, b.to_dict()[key]), key
-        assert b.obs.base is None  # a copy: dropping it frees its memory
+    # each trajectory's images in memory of their own: dropping one frees it
+    loaded = [t.obs for t in back]
+    assert not any(np.shares_memory(a, b) for i, a in enumerate(loaded) for b in loaded[i + 1 :])
+    # saved without a copy: the state holds the buffer's own arrays
+    assert all(a is t.obs for a, t in zip(buf.state_dict()["obs"], buf, strict=True))
+    # the one concatenated array of checkpoints before 2026-12-25 ("packed/1") still loads
+    v1 = buf.state_dict() | {"format": "packed/1", "obs": np.concatenate([t.obs for t in buf])}
+    older = TrajectoryBuffer(1)
+    older.load_state_dict(v1)
+    for a, b in zip(buf, older, strict=True):
+        assert np.array_equal(a.obs, b.obs) and b.obs.base is None  # copies, not views
     # the list of Trajectory.to_dict of older checkpoints still loads
     old = {"capacity_states": 50, "n_added": 4, "items": [t.to_dict() for t in buf]}
     again = TrajectoryBuffer(1)
@@ -118,3 +128,5 @@ def test_packed_state_keeps_every_field_through_a_checkpoint(tmp_path):
         bad = buf.state_dict()
         bad["lengths"] = bad["lengths"] + 1
         TrajectoryBuffer(1).load_state_dict(bad)
+    with pytest.raises(ValueError, match="inconsistent lengths"):
+        TrajectoryBuffer(1).load_state_dict(v1 | {"lengths": v1["lengths"] + 1})

@@ -170,11 +170,17 @@ class TrajectoryBuffer:
         return [self._items[i] for i in idx]
 
     def state_dict(self) -> dict:
-        """The buffer as a few flat arrays (``PACKED``): every trajectory's observations in one
-        uint8 array, its actions in another, one entry per trajectory for the rest.
+        """The buffer as a few flat arrays (``PACKED``): every trajectory's actions in one
+        array, one entry per trajectory for the rest, and the observations as a list of each
+        trajectory's own array (not copied).
 
         A checkpoint of a 1 M-step Letter run holds some 11,000 trajectories; saved as one
         dict of small arrays each, ``torch.save`` took 3.1 s of its 200 MB (every 50 k steps).
+        The observations were one concatenated array until 2026-12-25 (``"packed/1"``, still
+        loaded): a copy of every image, so a MiniHack run with 2 GiB buffers held twice that
+        while it wrote a checkpoint, and again while it loaded one (the kernel killed such runs
+        at 10.5 GB). One array per trajectory costs no copy either way: 11,000 trajectories of
+        60 9 x 9 images saved in 1.21 s against 0.90 s and loaded in 1.63 s against 0.09 s.
         """
         return _pack(list(self._items), self.capacity_states, self.n_added)
 
@@ -185,7 +191,7 @@ class TrajectoryBuffer:
         self.n_added = int(state["n_added"])
         if "items" in state:
             self._items = deque(Trajectory.from_dict(d) for d in state["items"])
-        elif state.get("format") == PACKED:
+        elif state.get("format") in (PACKED, PACKED_V1):
             self._items = deque(_unpack(state))
         else:
             raise ValueError(f"TrajectoryBuffer: unknown state format {state.get('format')!r}")
@@ -205,7 +211,7 @@ def _pack(items: list[Trajectory], capacity_states: int, n_added: int) -> dict:
     return {
         **head,
         "lengths": np.array([len(t) for t in items], dtype=np.int64),
-        "obs": np.concatenate([t.obs for t in items]),
+        "obs": [np.ascontiguousarray(t.obs) for t in items],
         "actions": np.concatenate([t.actions for t in items]).astype(np.int64),
         "success": np.array([t.success for t in items], dtype=bool),
         "task": np.array([t.task for t in items], dtype=np.int64),
@@ -218,8 +224,10 @@ def _pack(items: list[Trajectory], capacity_states: int, n_added: int) -> dict:
     }
 
 
-PACKED = "packed/1"
+PACKED = "packed/2"
 """``TrajectoryBuffer.state_dict``'s layout."""
+PACKED_V1 = "packed/1"
+"""The layout before 2026-12-25: the observations of every trajectory in one array."""
 
 
 def ending_key(traj: Trajectory) -> tuple[int, bytes]:
@@ -296,7 +304,7 @@ class EndingReserve:
         return _pack(list(self), self.capacity_states, self.n_added)
 
     def load_state_dict(self, state: dict) -> None:
-        if state.get("format") != PACKED:
+        if state.get("format") not in (PACKED, PACKED_V1):
             raise ValueError(f"EndingReserve: unknown state format {state.get('format')!r}")
         self.capacity_states = int(state["capacity_states"])
         self.n_added = int(state["n_added"])
@@ -316,20 +324,27 @@ def _unpack(state: dict) -> list[Trajectory]:
         return []
     lengths = np.asarray(state["lengths"], dtype=np.int64)
     stage_lengths = np.asarray(state["stage_lengths"], dtype=np.int64)
-    obs = np.asarray(state["obs"], dtype=np.uint8)
     actions = np.asarray(state["actions"], dtype=np.int64)
     stages = np.asarray(state["stage_indices"], dtype=np.int64)
     o_end = np.cumsum(lengths)
     a_end = np.cumsum(lengths - 1)
     s_end = np.cumsum(stage_lengths)
-    if len(lengths) != n or o_end[-1] != len(obs) or a_end[-1] != len(actions):
+    if isinstance(state["obs"], list):  # one array per trajectory, each its own memory
+        own = [np.asarray(o, dtype=np.uint8) for o in state["obs"]]
+        total = sum(len(o) for o in own)
+        if len(own) != n or any(len(o) != m for o, m in zip(own, lengths, strict=False)):
+            raise ValueError("TrajectoryBuffer: packed state with inconsistent lengths")
+    else:  # "packed/1": slices of one array, copied so that dropping one frees its memory
+        packed = np.asarray(state["obs"], dtype=np.uint8)
+        total = len(packed)
+        own = [packed[o_end[i] - lengths[i] : o_end[i]].copy() for i in range(n)]
+    if len(lengths) != n or o_end[-1] != total or a_end[-1] != len(actions):
         raise ValueError("TrajectoryBuffer: packed state with inconsistent lengths")
     per_item = ("success", "task", "node", "cond_index", "episode_id", "novel")
     return [
         Trajectory.from_dict(
             {
-                # copies, so that dropping old trajectories frees their memory
-                "obs": obs[o_end[i] - lengths[i] : o_end[i]].copy(),
+                "obs": own[i],
                 "actions": actions[a_end[i] - lengths[i] + 1 : a_end[i]].copy(),
                 "stage_indices": stages[s_end[i] - stage_lengths[i] : s_end[i]].copy(),
                 **{key: state[key][i] for key in per_item},
