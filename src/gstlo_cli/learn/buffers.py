@@ -179,8 +179,9 @@ class TrajectoryBuffer:
         The observations were one concatenated array until 2026-12-25 (``"packed/1"``, still
         loaded): a copy of every image, so a MiniHack run with 2 GiB buffers held twice that
         while it wrote a checkpoint, and again while it loaded one (the kernel killed such runs
-        at 10.5 GB). One array per trajectory costs no copy either way: 11,000 trajectories of
-        60 9 x 9 images saved in 1.21 s against 0.90 s and loaded in 1.63 s against 0.09 s.
+        at 10.5 GB). One array per trajectory costs no copy either way, and some time where
+        the trajectories are many and small (``bench/bench_checkpoint.py``, docs/benchmarks.md,
+        "Checkpoints").
         """
         return _pack(list(self._items), self.capacity_states, self.n_added)
 
