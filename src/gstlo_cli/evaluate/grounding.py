@@ -225,13 +225,18 @@ class Session:
         from gstlo_cli.learn.grounder import obs_keys
 
         g = self.grounder
-        stored = (*g.positive, *g.negative, *getattr(g, "reserve", ()))
-        cache = {tr.episode_id: self._obs_keys.get(tr.episode_id) for tr in stored}
-        for tr in stored:
-            if cache[tr.episode_id] is None:
-                cache[tr.episode_id] = obs_keys(tr.obs)
+        # one trajectory per episode: the reserve holds successes that B_P holds too
+        stored = {
+            tr.episode_id: tr for tr in (*g.positive, *g.negative, *getattr(g, "reserve", ()))
+        }
+        cache = {e: self._obs_keys.get(e) for e in stored}
+        for e, tr in stored.items():
+            if cache[e] is None:
+                cache[e] = obs_keys(tr.obs)
         self._obs_keys = cache
-        return self.recorder.labels_by_image(stored, obs, lambda tr: cache[tr.episode_id])
+        return self.recorder.labels_by_image(
+            list(stored.values()), obs, lambda tr: cache[tr.episode_id]
+        )
 
     def _trajectories_per_task(self, fn, limit: int = 200) -> list[list[tuple]]:
         """Stored trajectories as (important states per step, success bit), per task: the

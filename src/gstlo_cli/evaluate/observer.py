@@ -34,9 +34,9 @@ class TruthRecorder(Observer):
         # Append-only log of (episode, t, label mask, row, col), one numpy block per vector step;
         # indexed lazily when the evaluator asks.
         self._blocks: list[np.ndarray] = []
-        self._index: dict[tuple[int, int], tuple[int, int, int]] | None = None
         self._sorted: tuple[np.ndarray, np.ndarray] | None = None
-        """(sorted ``episode << 20 | t`` keys, their label masks): ``masks_at``'s index."""
+        """(sorted ``episode << 20 | t`` keys, the log's rows in that order): the index that
+        ``labels_at``, ``position_at`` and ``masks_at`` read (states ``t < 2 ** 20``)."""
         self.important: dict[int, tuple[int, int]] = {}
         """S_I index -> (episode_id, t) of its representative observation."""
         self._running: dict[int, np.ndarray] = {}
@@ -56,7 +56,6 @@ class TruthRecorder(Observer):
         block[:, 2] = masks
         block[:, 3:] = np.asarray(positions, dtype=np.int64).reshape(len(masks), 2)
         self._blocks.append(block)
-        self._index = None
         self._sorted = None
 
     def on_reset(self, task: int, episode_ids: np.ndarray, infos: dict) -> None:
@@ -100,11 +99,26 @@ class TruthRecorder(Observer):
             recent.extend(int(m).bit_count() for m in whole)
             running[ended] = masks[ended]
 
-    def _lookup(self, episode_id: int, t: int) -> tuple[int, int, int]:
-        if self._index is None:
+    def _find(self, episode_ids, ts) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(the log's rows in key order, the row of each ``(episode_ids[i], ts[i])``, whether it
+        is recorded); a state logged twice reads its last entry."""
+        if self._sorted is None:
             rows = np.concatenate(self._blocks) if self._blocks else np.zeros((0, 5), np.int64)
-            self._index = {(int(r[0]), int(r[1])): (int(r[2]), int(r[3]), int(r[4])) for r in rows}
-        return self._index[(int(episode_id), int(t))]
+            keys = rows[:, 0] << 20 | rows[:, 1]
+            order = np.argsort(keys, kind="stable")
+            self._sorted = (keys[order], rows[order])
+        keys, rows = self._sorted
+        want = np.asarray(episode_ids, dtype=np.int64) << 20 | np.asarray(ts, dtype=np.int64)
+        at = np.clip(np.searchsorted(keys, want, side="right") - 1, 0, None)
+        hit = keys[at] == want if len(keys) else np.zeros(want.shape, dtype=bool)
+        return rows, at, hit
+
+    def _lookup(self, episode_id: int, t: int) -> tuple[int, int, int]:
+        rows, at, hit = self._find([episode_id], [t])
+        if not hit[0]:
+            raise KeyError((int(episode_id), int(t)))
+        _, _, mask, row, col = (int(v) for v in rows[at[0]])
+        return mask, row, col
 
     def on_important_state(self, index: int, episode_id: int, t: int, task: int) -> None:
         self.important[int(index)] = (int(episode_id), int(t))
@@ -120,18 +134,9 @@ class TruthRecorder(Observer):
 
     def masks_at(self, episode_ids: np.ndarray, ts: np.ndarray) -> np.ndarray:
         """int64 [N]: the label mask of state ``ts[i]`` of episode ``episode_ids[i]``, 0 where
-        none is recorded (vectorised ``labels_at``; states ``t < 2 ** 20``)."""
-        if self._sorted is None:
-            rows = np.concatenate(self._blocks) if self._blocks else np.zeros((0, 5), np.int64)
-            keys = rows[:, 0] << 20 | rows[:, 1]
-            order = np.argsort(keys, kind="stable")
-            self._sorted = (keys[order], rows[order, 2])
-        keys, masks = self._sorted
-        want = np.asarray(episode_ids, dtype=np.int64) << 20 | np.asarray(ts, dtype=np.int64)
-        if not len(keys):
-            return np.zeros(len(want), dtype=np.int64)
-        at = np.minimum(np.searchsorted(keys, want), len(keys) - 1)
-        return np.where(keys[at] == want, masks[at], 0)
+        none is recorded (vectorised ``labels_at``)."""
+        rows, at, hit = self._find(episode_ids, ts)
+        return np.where(hit, rows[at, 2], 0) if len(rows) else np.zeros(len(hit), np.int64)
 
     def labels_by_image(
         self,
@@ -190,7 +195,6 @@ class TruthRecorder(Observer):
         rows = np.concatenate(self._blocks)
         mask = np.isin(rows[:, 0], np.fromiter(keep, dtype=np.int64, count=len(keep)))
         self._blocks = [rows[mask]]
-        self._index = None
         self._sorted = None
 
     def state_dict(self) -> dict:
@@ -209,7 +213,6 @@ class TruthRecorder(Observer):
         if list(state["symbols"]) != list(self.symbols):
             raise ValueError("the checkpoint's evaluator record has other symbols")
         self._blocks = [state["log"].numpy().astype(np.int64)]
-        self._index = None
         self._sorted = None
         self.important = {int(i): (int(e), int(t)) for i, (e, t) in state["important"].items()}
         # checkpoints written before 2026-12-24 (fifteenth session) keep no such counts

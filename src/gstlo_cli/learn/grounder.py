@@ -850,14 +850,14 @@ class Grounder:
         visits = self._visits[k]
         keys = obs_keys(reached)
         slots = keys & (len(visits) - 1)
-        alpha = self.config.ppo.novelty_alpha
+        beta, alpha = self.config.ppo.novelty_bonus, self.config.ppo.novelty_alpha
         if alpha > 0 and run is not None:  # NovelD: N(o) of where the step began, read first
             began = visits[obs_keys(run.obs) & (len(visits) - 1)]
+            less = alpha * beta / np.sqrt(np.maximum(began, 1))
+        else:
+            less = 0.0
         np.add.at(visits, slots, 1)
-        bonus = self.config.ppo.novelty_bonus / np.sqrt(visits[slots].astype(np.float64))
-        if alpha > 0 and run is not None:
-            less = alpha * self.config.ppo.novelty_bonus / np.sqrt(np.maximum(began, 1))
-            bonus = np.maximum(bonus - less, 0.0)
+        bonus = np.maximum(beta / np.sqrt(visits[slots].astype(np.float64)) - less, 0.0)
         if run is not None and run.ep_keys is not None:
             t = run.t
             before = np.arange(int(t.max()))[None, :] < t[:, None]
