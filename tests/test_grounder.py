@@ -861,6 +861,46 @@ def test_noveld_pays_the_novelty_of_the_view_reached_less_alpha_times_that_of_th
         LearnerConfig.from_dict({"ppo": {"novelty_alpha": 1.5}})
 
 
+def _change_grounder(coef: float) -> Grounder:
+    cfg = small_ppo(small_config())
+    cfg.ppo.change_bonus = coef
+    return Grounder(TinyLetterVec(8, "a;b", LETTERS), ["a;b"], cfg, seed=0)
+
+
+def test_change_bonus_pays_the_growth_of_the_pixels_that_differ_from_the_episodes_start(tmp_path):
+    """``ppo.change_bonus``: ``C``, the percent of pixels that differ from the episode's first
+    observation by more than the tolerance, is 0 at the start, counts whole pixels, and the
+    bonus reaching PPO changes its learning; a resumed run equals the uninterrupted one."""
+    torch.set_num_threads(1)
+    g = _change_grounder(2.0)
+    g._reset_all()
+    run = g._runs[0]
+    start = run.ep_obs[:, 0].copy()
+    np.testing.assert_array_equal(g._changed(run, start), np.zeros(run.n))
+    pixels = int(np.prod(start.shape[1:-1]))
+    reached = start.copy()
+    reached[0, 0, 0, 0] = (int(start[0, 0, 0, 0]) + 128) % 256  # one pixel, one channel
+    reached[1, 0, 0, :] = np.clip(start[1, 0, 0, :].astype(int) + 10, 0, 255)  # within tolerance
+    reached[2, :2, 0, 2] = (start[2, :2, 0, 2].astype(int) + 128) % 256  # two pixels
+    got = g._changed(run, reached)
+    np.testing.assert_allclose(got[:3], [100 / pixels, 0.0, 200 / pixels])
+    np.testing.assert_array_equal(got[3:], 0.0)
+    g.config.ppo.change_tolerance = 5
+    assert g._changed(run, reached)[1] == 100 / pixels
+    g, _ = checkpoint_and_resume(lambda: _change_grounder(2.0), tmp_path / "ck.pt", 1500, 3000)
+    plain = _change_grounder(0.0)
+    plain.run(3000)
+    assert plain.env_steps == g.env_steps
+    assert plain.losses["ppo_value_loss"] != g.losses["ppo_value_loss"]  # it reaches PPO
+    assert np.all(plain._runs[0].changed == 0.0) and np.any(g._runs[0].changed > 0.0)
+    from gstlo_cli.learn.config import ConfigError
+
+    with pytest.raises(ConfigError, match="'ppo.change_bonus'.*>= 0"):
+        LearnerConfig.from_dict({"ppo": {"change_bonus": -1}})
+    with pytest.raises(ConfigError, match="'ppo.change_tolerance'"):
+        LearnerConfig.from_dict({"ppo": {"change_tolerance": 300}})
+
+
 def _sil_grounder(coef: float) -> Grounder:
     cfg = small_ppo(small_config())
     cfg.ppo.sil_coef = coef

@@ -507,6 +507,10 @@ class LearnerConfig(ConfigFile):
             raise ConfigError("ppo.novelty_alpha", "must be in 0..1 (0: the plain count bonus)")
         if not 10 <= self.ppo.novelty_table_bits <= 30:
             raise ConfigError("ppo.novelty_table_bits", "must be in 10..30")
+        if not self.ppo.change_bonus >= 0:
+            raise ConfigError("ppo.change_bonus", "must be >= 0 (0 turns it off)")
+        if not 0 <= self.ppo.change_tolerance <= 254:
+            raise ConfigError("ppo.change_tolerance", "must be in 0..254")
         if not self.ppo.sil_coef >= 0:
             raise ConfigError("ppo.sil_coef", "must be >= 0 (0 turns it off)")
         if not self.ppo.sil_value_coef >= 0:

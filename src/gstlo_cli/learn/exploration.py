@@ -142,6 +142,18 @@ class PPOConfig:
     for stepping into what is rarer than where the step began, not for lingering among rare
     views (NovelD's 0.5; 0: the plain count bonus). ``N(o)`` is read before this step's visits
     are counted, and 1 for a view never counted (an episode's first)."""
+    change_bonus: float = 0.0
+    """Reward per percent of the image's pixels that differ from the episode's first
+    observation, paid as that percentage changes: a step from ``o`` to ``o'`` adds
+    ``change_bonus x (C(o') - C(o))`` to ``pi_exp``'s reward, ``C`` the percentage (a pixel
+    differs when a channel moves by more than ``change_tolerance``). Not in the paper (0: off);
+    ``Grounder`` computes it from the observations alone (module docstring of
+    ``learn.grounder``). Meant for maps seen whole from a fixed camera (MiniHack, Room), where
+    a state differs from the start by what the agent changed; an egocentric view (Letter World)
+    shifts at every move and makes it noise."""
+    change_tolerance: int = 24
+    """A pixel counts as changed for ``change_bonus`` when one of its channels differs from the
+    episode's first observation by more than this (0..254; above observation noise)."""
     sil_coef: float = 0.0
     """Weight of self-imitation learning (Oh et al. 2018) on the task's stored successes, added
     after the PPO epochs of every update (module docstring). Not in the paper (0: off, the

@@ -101,6 +101,21 @@ Decisions where the paper is vague are documented on ``LearnerConfig`` fields an
   pays NovelD's novelty difference, ``beta max(N(o')^-1/2 - alpha N(o)^-1/2, 0)``: in MiniHack
   the step that leaves a cell whose food was just eaten, or kicks a stone, steps into a map
   rarer than the one it left, while wandering a map already changed pays little.
+- Change bonus (``ppo.change_bonus``, not in the paper, 0 by default): ``pi_exp``'s reward at
+  each step adds ``coef x (C(o') - C(o))``, ``C`` the percentage of the image's pixels that
+  differ from the episode's first observation (``_changed``; ``run.changed`` holds ``C`` of
+  each row's current observation, 0 at an episode's start). Summed over an episode it pays
+  ``coef x C`` of the observation where ``pi_exp`` handed back (its last), less ``C`` where it
+  took over: it pays for leaving the map changed. It is not potential-based shaping in the
+  sense of Ng et al. (1999): nothing is taken back at the episode's end, since the point is to
+  favour episodes that change the map. Why: on MiniHack's tasks that need five or six objects
+  in one episode (protocol tasks 1 and 5) no setting of the count bonus, NovelD or
+  self-imitation gave one success in 2 M steps; the count bonus pays for any rare view, and a
+  view is rare as much for where the hero stands as for what it ate. Measured with uniform
+  random actions (80 x 80 images, 60 episodes): an episode's last image differs from its first
+  in 1.3 % of the pixels when it touched no object (the hero's start cell and its cell now),
+  1.7 % after one object and 1.8 to 2.7 % after two to four. It reads nothing but the
+  observations.
 - Self-imitation (``ppo.sil_coef``, not in the paper, 0 by default; ``learn.exploration``'s
   docstring): every PPO update of task ``k`` also imitates task ``k``'s stored successes where
   their return beats the critic (``_sil_demos``). It reads ``B_P``, what the learner kept.
@@ -213,6 +228,9 @@ class _TaskRun:
         self.cond_index = np.full(n, -1, dtype=np.int64)
         self.node = np.array(["v0"] * n, dtype=object)
         self.hidden: Any = None
+        self.changed = np.zeros(n, dtype=np.float64)
+        """Percent of the pixels of ``obs`` that differ from the episode's first observation
+        (``ppo.change_bonus``; 0 when it is off)."""
         self.ep_keys: np.ndarray | None = None
         """int64 [n, length + 1]: the keys of ``ep_obs`` (only with ``ppo.novelty_episodic``)."""
 
@@ -723,6 +741,7 @@ class Grounder:
         run.episode_ids[mask] = ids
         run.t[mask] = 0
         run.ep_obs[mask, 0] = obs[mask]
+        run.changed[mask] = 0.0
         if self._visits and self.config.ppo.novelty_episodic:
             if run.ep_keys is None:
                 run.ep_keys = np.zeros((run.n, run.ep_act.shape[1] + 1), dtype=np.int64)
@@ -798,6 +817,10 @@ class Grounder:
             reward = np.where(rewarded, cfg.success_reward, 0.0)
             if self._visits:
                 reward = reward + self._novelty(k, reached, run)
+            if cfg.ppo.change_bonus > 0:
+                changed = self._changed(run, reached)
+                reward = reward + cfg.ppo.change_bonus * (changed - run.changed)
+                run.changed = changed
             ppo.record(
                 run.obs,
                 actions,
@@ -839,6 +862,17 @@ class Grounder:
             first = max(0, int(traj.cond_index), int(stages.max()) if stages.size else 0)
             out.append(Demo(traj.obs, traj.actions, first, self.config.success_reward))
         return out
+
+    def _changed(self, run: _TaskRun, reached: np.ndarray) -> np.ndarray:
+        """float [n]: the percentage of the pixels of each row's ``reached`` observation that
+        differ from its episode's first (``run.ep_obs[:, 0]``) by more than
+        ``ppo.change_tolerance`` in some channel (``ppo.change_bonus``)."""
+        first = run.ep_obs[:, 0]
+        if reached.ndim == 3:  # [n, H, W] without channels
+            reached, first = reached[..., None], first[..., None]
+        diff = np.abs(reached.astype(np.int16) - first.astype(np.int16))
+        moved = (diff > self.config.ppo.change_tolerance).any(axis=-1)
+        return moved.reshape(run.n, -1).mean(axis=1) * 100.0
 
     def _novelty(self, k: int, reached: np.ndarray, run: _TaskRun | None = None) -> np.ndarray:
         """float [n]: ``ppo.novelty_bonus / sqrt(N)`` for each row's reached observation, its
