@@ -887,6 +887,19 @@ def test_change_bonus_pays_the_growth_of_the_pixels_that_differ_from_the_episode
     np.testing.assert_array_equal(got[3:], 0.0)
     g.config.ppo.change_tolerance = 5
     assert g._changed(run, reached)[1] == 100 / pixels
+    g.config.ppo.change_tolerance = 24
+    # the reward is coef x the step of C; a step of most of the image at once pays nothing
+    run.changed[:] = 0.0
+    assert pixels == 25  # one pixel is 4 points of C, under the limit of 5; two are over it
+    np.testing.assert_allclose(g._change_reward(run, reached)[:3], [2.0 * 4, 0.0, 0.0])
+    run.changed[:] = 0.0
+    g.config.ppo.change_step_limit = 10.0
+    np.testing.assert_allclose(g._change_reward(run, reached)[:3], [2.0 * 4, 0.0, 2.0 * 8])
+    dark = (start.astype(int) + 128).astype(np.uint8)  # every pixel: C = 100
+    np.testing.assert_array_equal(g._change_reward(run, dark), np.zeros(run.n))
+    np.testing.assert_array_equal(run.changed, np.full(run.n, 100.0))  # C follows the image
+    np.testing.assert_array_equal(g._change_reward(run, start), np.zeros(run.n))  # and back
+    np.testing.assert_array_equal(run.changed, np.zeros(run.n))
     g, _ = checkpoint_and_resume(lambda: _change_grounder(2.0), tmp_path / "ck.pt", 1500, 3000)
     plain = _change_grounder(0.0)
     plain.run(3000)
@@ -897,6 +910,8 @@ def test_change_bonus_pays_the_growth_of_the_pixels_that_differ_from_the_episode
 
     with pytest.raises(ConfigError, match="'ppo.change_bonus'.*>= 0"):
         LearnerConfig.from_dict({"ppo": {"change_bonus": -1}})
+    with pytest.raises(ConfigError, match="'ppo.change_step_limit'"):
+        LearnerConfig.from_dict({"ppo": {"change_step_limit": 0}})
     with pytest.raises(ConfigError, match="'ppo.change_tolerance'"):
         LearnerConfig.from_dict({"ppo": {"change_tolerance": 300}})
 

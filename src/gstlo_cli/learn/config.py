@@ -509,6 +509,8 @@ class LearnerConfig(ConfigFile):
             raise ConfigError("ppo.novelty_table_bits", "must be in 10..30")
         if not self.ppo.change_bonus >= 0:
             raise ConfigError("ppo.change_bonus", "must be >= 0 (0 turns it off)")
+        if not self.ppo.change_step_limit > 0:
+            raise ConfigError("ppo.change_step_limit", "must be > 0 (percentage points)")
         if not 0 <= self.ppo.change_tolerance <= 254:
             raise ConfigError("ppo.change_tolerance", "must be in 0..254")
         if not self.ppo.sil_coef >= 0:

@@ -151,6 +151,12 @@ class PPOConfig:
     ``learn.grounder``). Meant for maps seen whole from a fixed camera (MiniHack, Room), where
     a state differs from the start by what the agent changed; an egocentric view (Letter World)
     shifts at every move and makes it noise."""
+    change_step_limit: float = 5.0
+    """A step that moves ``change_bonus``'s percentage by more than this many points pays
+    nothing for it (``C`` still follows the image): a change of much of the image at once is
+    the view's, not the map's. In MiniHack rotten food can blind the hero, and NetHack then
+    draws 94 % of the 80 x 80 image dark until sight returns; paid, that step was worth 465
+    against the success's 10. A kicked stone moves 2 cells (under 1 %)."""
     change_tolerance: int = 24
     """A pixel counts as changed for ``change_bonus`` when one of its channels differs from the
     episode's first observation by more than this (0..254; above observation noise)."""

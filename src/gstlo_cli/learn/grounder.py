@@ -106,7 +106,10 @@ Decisions where the paper is vague are documented on ``LearnerConfig`` fields an
   differ from the episode's first observation (``_changed``; ``run.changed`` holds ``C`` of
   each row's current observation, 0 at an episode's start). Summed over an episode it pays
   ``coef x C`` of the observation where ``pi_exp`` handed back (its last), less ``C`` where it
-  took over: it pays for leaving the map changed. It is not potential-based shaping in the
+  took over: it pays for leaving the map changed. A step that moves ``C`` by more than
+  ``ppo.change_step_limit`` points (5) pays nothing: in MiniHack, rotten food can blind the
+  hero, and NetHack then draws 94 % of the image dark (measured: a jump from 1.0 to 94.0 and,
+  17 steps later, back to 1.4); paid, the one step was worth 465 against the success's 10. It is not potential-based shaping in the
   sense of Ng et al. (1999): nothing is taken back at the episode's end, since the point is to
   favour episodes that change the map. Why: on MiniHack's tasks that need five or six objects
   in one episode (protocol tasks 1 and 5) no setting of the count bonus, NovelD or
@@ -818,9 +821,7 @@ class Grounder:
             if self._visits:
                 reward = reward + self._novelty(k, reached, run)
             if cfg.ppo.change_bonus > 0:
-                changed = self._changed(run, reached)
-                reward = reward + cfg.ppo.change_bonus * (changed - run.changed)
-                run.changed = changed
+                reward = reward + self._change_reward(run, reached)
             ppo.record(
                 run.obs,
                 actions,
@@ -862,6 +863,16 @@ class Grounder:
             first = max(0, int(traj.cond_index), int(stages.max()) if stages.size else 0)
             out.append(Demo(traj.obs, traj.actions, first, self.config.success_reward))
         return out
+
+    def _change_reward(self, run: _TaskRun, reached: np.ndarray) -> np.ndarray:
+        """float [n]: ``ppo.change_bonus`` times each row's step of ``C`` (``_changed``) from
+        ``run.obs`` to ``reached``, 0 where the step exceeds ``ppo.change_step_limit``; sets
+        ``run.changed`` to ``C`` of ``reached``."""
+        changed = self._changed(run, reached)
+        step = changed - run.changed
+        step[np.abs(step) > self.config.ppo.change_step_limit] = 0.0  # the view's, not the map's
+        run.changed = changed
+        return self.config.ppo.change_bonus * step
 
     def _changed(self, run: _TaskRun, reached: np.ndarray) -> np.ndarray:
         """float [n]: the percentage of the pixels of each row's ``reached`` observation that
