@@ -109,10 +109,11 @@ Decisions where the paper is vague are documented on ``LearnerConfig`` fields an
   took over: it pays for leaving the map changed. A step that moves ``C`` by more than
   ``ppo.change_step_limit`` points (5) pays nothing: in MiniHack, rotten food can blind the
   hero, and NetHack then draws 94 % of the image dark (measured: a jump from 1.0 to 94.0 and,
-  17 steps later, back to 1.4); paid, the one step was worth 465 against the success's 10. It is not potential-based shaping in the
-  sense of Ng et al. (1999): nothing is taken back at the episode's end, since the point is to
-  favour episodes that change the map. Why: on MiniHack's tasks that need five or six objects
-  in one episode (protocol tasks 1 and 5) no setting of the count bonus, NovelD or
+  17 steps later, back to 1.4); paid, the one step was worth 465 against the success's 10.
+  It is not potential-based shaping in the sense of Ng et al. (1999): nothing is taken back at
+  the episode's end, since the point is to favour episodes that change the map. Why: on
+  MiniHack's tasks that need five or six objects in one episode (protocol tasks 1 and 5) no
+  setting of the count bonus, NovelD or
   self-imitation gave one success in 2 M steps; the count bonus pays for any rare view, and a
   view is rare as much for where the hero stands as for what it ate. Measured with uniform
   random actions (80 x 80 images, 60 episodes): an episode's last image differs from its first
