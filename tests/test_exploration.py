@@ -363,3 +363,26 @@ def test_self_imitation_raises_the_stored_successes_actions_and_only_those_it_ma
     skipped, stats = results[(1.0, N_CELLS - 1)]
     assert "ppo_sil_adv" not in stats
     np.testing.assert_allclose(skipped, base, atol=1e-6)  # nothing trained: PPO's change alone
+
+
+def test_self_imitation_draws_its_successes_by_their_weights() -> None:
+    """``Demo.weight`` (``sil_by_ending``): a success of weight 0 beside one of weight 1 is never
+    drawn, so the update equals the one given the weighted success alone."""
+    demo = _corridor_demo()
+    other = demo._replace(actions=np.zeros_like(demo.actions))  # the same views, other actions
+    changes = []
+    for demos in ([demo], [demo._replace(weight=0.5), other._replace(weight=0.0)]):
+        cfg = PPOConfig(**{**TINY, "sil_coef": 1.0, "sil_updates": 4, "sil_episodes": 1})
+        ppo = RecurrentPPO(OBS_SHAPE, 3, cfg, seed=0)
+        before = _demo_log_prob(ppo, demo)
+        env = Corridor(2, limit=3)
+        obs, hidden, start = env.obs(), ppo.initial_state(2), np.ones(2, dtype=bool)
+        for _ in range(40):
+            _, hidden, extras = ppo.act(obs, hidden, start)
+            taken = np.full(2, 2)
+            nxt, reward, done, _ = env.step(taken)
+            ppo.record(obs, taken, reward, done, np.ones(2, dtype=bool), extras)
+            obs, start = nxt, done
+        ppo.update(demos)
+        changes.append(_demo_log_prob(ppo, demo) - before)
+    np.testing.assert_allclose(changes[1], changes[0], atol=1e-6)

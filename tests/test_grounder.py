@@ -937,3 +937,31 @@ def test_self_imitation_learns_from_the_tasks_stored_successes_and_resumes_exact
     plain.run(3000)
     assert "ppo_sil_adv" not in plain.losses
     assert plain.losses["ppo_value_loss"] != g.losses["ppo_value_loss"]
+
+
+def test_self_imitation_by_ending_draws_every_ending_of_b_p_and_the_reserve_equally(tmp_path):
+    """``ppo.sil_by_ending``: the demos are the task's successes in ``B_P`` and the ending
+    reserve, each episode once, weighted so that each ending (``ending_key``) weighs 1 in all;
+    the run resumes exactly and learns otherwise than uniform self-imitation."""
+    from gstlo_cli.learn.buffers import ending_key
+
+    def make() -> Grounder:
+        g = _sil_grounder(1.0)
+        g.config.ppo.sil_by_ending = True
+        return g
+
+    g, _ = checkpoint_and_resume(make, tmp_path / "ck.pt", 1500, 3000)
+    demos = g._sil_demos(0)
+    stored = {t.episode_id: t for t in [*g.positive, *g.reserve] if t.task == 0}
+    assert len(demos) == len(stored) and len(g.reserve) > 0
+    totals: dict = {}
+    for d in demos:
+        match = [t for t in stored.values() if t.obs is d.obs]
+        assert len(match) == 1
+        key = ending_key(match[0])
+        totals[key] = totals.get(key, 0.0) + d.weight
+    np.testing.assert_allclose(list(totals.values()), 1.0)
+    assert len(totals) < len(demos)  # some endings repeat, so the draw is not uniform
+    uniform = _sil_grounder(1.0)
+    uniform.run(3000)
+    assert uniform.losses["ppo_value_loss"] != g.losses["ppo_value_loss"]

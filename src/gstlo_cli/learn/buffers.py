@@ -239,8 +239,8 @@ def ending_key(traj: Trajectory) -> tuple[int, bytes]:
 
 
 class EndingReserve:
-    """Successes kept by how they end, for the agreement search (``learn.agreement``); not in
-    the paper, and the learner never reads it.
+    """Successes kept by how they end, for the agreement search (``learn.agreement``) and, with
+    ``ppo.sil_by_ending``, for ``pi_exp``'s self-imitation; not in the paper.
 
     Why (docs/benchmarks.md): ``B_P`` is a FIFO, so the successes of a rarely taken branch
     leave it. In Room's ``b&a|(d;e;c)`` the successes by ``d;e;c`` came while ``v0`` was

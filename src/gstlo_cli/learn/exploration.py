@@ -168,6 +168,11 @@ class PPOConfig:
     """Gradient steps of self-imitation per PPO update (with ``sil_coef`` > 0)."""
     sil_episodes: int = 4
     """Stored successes re-run, whole, in each self-imitation step."""
+    sil_by_ending: bool = False
+    """Draw self-imitation's successes evenly by how they end (their ``ending_key``: the task
+    and the last image) from ``B_P`` and the ending reserve together, rather than uniformly
+    from ``B_P``: a route that is taken often cannot crowd out the others (Grounder's
+    ``_sil_demos``). False: uniform over ``B_P``, as before."""
     sil_value_coef: float = 0.01
     """Weight of self-imitation's value term ``0.5 max(G - V, 0)^2`` (Oh et al.: 0.01)."""
 
@@ -404,6 +409,8 @@ class Demo(NamedTuple):
     """The first step trained on (the steps before it were guided)."""
     reward: float
     """The success reward received on the last step."""
+    weight: float = 1.0
+    """How likely it is drawn, relative to the others (``sil_by_ending``); all 1: uniform."""
 
 
 class Rollout(NamedTuple):
@@ -846,7 +853,12 @@ class RecurrentPPO:
         stats: dict[str, list[float]] = {"sil_policy_loss": [], "sil_value_loss": [], "sil_adv": []}
         for _ in range(cfg.sil_updates):
             k = min(cfg.sil_episodes, len(demos))
-            pick = torch.randperm(len(demos), generator=self._gen)[:k].numpy()
+            weights = [float(d.weight) for d in demos]
+            if all(w == 1.0 for w in weights):
+                pick = torch.randperm(len(demos), generator=self._gen)[:k].numpy()
+            else:  # sil_by_ending: drawn by weight, without replacement
+                w = torch.as_tensor(weights, dtype=torch.float64)
+                pick = torch.multinomial(w, k, replacement=False, generator=self._gen).numpy()
             chosen = [demos[int(i)] for i in pick]
             lens = np.array([len(d.actions) for d in chosen])
             offsets = np.cumsum(lens) - lens

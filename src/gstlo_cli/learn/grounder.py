@@ -122,7 +122,12 @@ Decisions where the paper is vague are documented on ``LearnerConfig`` fields an
   observations.
 - Self-imitation (``ppo.sil_coef``, not in the paper, 0 by default; ``learn.exploration``'s
   docstring): every PPO update of task ``k`` also imitates task ``k``'s stored successes where
-  their return beats the critic (``_sil_demos``). It reads ``B_P``, what the learner kept.
+  their return beats the critic (``_sil_demos``). It reads ``B_P``, what the learner kept;
+  with ``ppo.sil_by_ending`` (off by default) also the ending reserve, and it draws the
+  successes evenly by how they end. Why: on MiniHack's ``rock|pancake&meat&(apple|orange|
+  stone)`` every success kicked the rock from 600 k steps on with self-imitation (0.17),
+  where the default's slower start had ended successes at four objects (0.67); ``B_P`` is a
+  FIFO and was all rock, while the reserve keeps each ending as long as a larger one exists.
 - Speed: per-step arrival detection, FF guidance and the FF targets read ``f_theta`` and
   ``F_theta`` through per-observation caches, emptied when those networks change and by
   ``restart_episodes`` / ``load_state_dict`` (so a resumed run recomputes what an uninterrupted
@@ -148,6 +153,7 @@ from gstlo_cli.learn.buffers import (
     TrajectoryBuffer,
     capacity_for,
     choose,
+    ending_key,
     sample_transitions,
 )
 from gstlo_cli.learn.config import LearnerConfig
@@ -851,18 +857,35 @@ class Grounder:
     def _sil_demos(self, k: int) -> list:
         """Task ``k``'s successes in ``B_P`` for ``pi_exp``'s self-imitation (``ppo.sil_coef``):
         those that were rewarded (at a reopened node, the ``novel`` ones), each trained from the
-        step after its last guided stage (its path's last arrival, or the start at ``v0``)."""
+        step after its last guided stage (its path's last arrival, or the start at ``v0``).
+        With ``ppo.sil_by_ending``, the successes of the ending reserve join them (each episode
+        once) and each is weighted by one over the number of them that end alike
+        (``ending_key``), so every way of ending is drawn equally often."""
         from gstlo_cli.learn.exploration import Demo
 
         reopened = self.rebuilt[k].reopened
-        out = []
-        for traj in self.positive:
+        by_ending = self.config.ppo.sil_by_ending
+        pool = list(self.positive)
+        if by_ending:  # B_P and the reserve, each episode once
+            held = {t.episode_id for t in pool}
+            pool += [t for t in self.reserve if t.episode_id not in held]
+        kept = []
+        for traj in pool:
             unpaid = traj.node in reopened and not traj.novel
             if traj.task != k or len(traj.actions) < 1 or unpaid:
                 continue
+            kept.append(traj)
+        sizes: dict = {}
+        if by_ending:
+            keys = [ending_key(t) for t in kept]
+            for key in keys:
+                sizes[key] = sizes.get(key, 0) + 1
+        out = []
+        for i, traj in enumerate(kept):
             stages = traj.stage_indices
             first = max(0, int(traj.cond_index), int(stages.max()) if stages.size else 0)
-            out.append(Demo(traj.obs, traj.actions, first, self.config.success_reward))
+            weight = 1.0 / sizes[keys[i]] if by_ending else 1.0
+            out.append(Demo(traj.obs, traj.actions, first, self.config.success_reward, weight))
         return out
 
     def _change_reward(self, run: _TaskRun, reached: np.ndarray) -> np.ndarray:
