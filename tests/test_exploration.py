@@ -334,6 +334,18 @@ def _demo_log_prob(ppo: RecurrentPPO, demo) -> np.ndarray:
     return lp[torch.arange(len(demo.actions)), torch.as_tensor(demo.actions)].numpy()
 
 
+def _idle_rollout(ppo: RecurrentPPO) -> None:
+    """Record a rollout with no success: stay put for the whole episode, 40 steps of 2 envs."""
+    env = Corridor(2, limit=3)
+    obs, hidden, start = env.obs(), ppo.initial_state(2), np.ones(2, dtype=bool)
+    for _ in range(40):
+        _, hidden, extras = ppo.act(obs, hidden, start)
+        taken = np.full(2, 2)
+        nxt, reward, done, _ = env.step(taken)
+        ppo.record(obs, taken, reward, done, np.ones(2, dtype=bool), extras)
+        obs, start = nxt, done
+
+
 def test_self_imitation_raises_the_stored_successes_actions_and_only_those_it_may() -> None:
     """``sil_coef``: an update given a stored success makes its actions likelier at the steps
     from ``first`` on (the critic starts below the return, so ``max(G - V, 0) > 0``); with
@@ -344,15 +356,7 @@ def test_self_imitation_raises_the_stored_successes_actions_and_only_those_it_ma
         cfg = PPOConfig(**{**TINY, "sil_coef": coef, "sil_updates": 8, "lr": 1e-3})
         ppo = RecurrentPPO(OBS_SHAPE, 3, cfg, seed=0)
         before = _demo_log_prob(ppo, demo)
-        # a rollout with no success: stay put for the whole episode
-        env = Corridor(2, limit=3)
-        obs, hidden, start = env.obs(), ppo.initial_state(2), np.ones(2, dtype=bool)
-        for _ in range(40):
-            _, hidden, extras = ppo.act(obs, hidden, start)
-            taken = np.full(2, 2)
-            nxt, reward, done, _ = env.step(taken)
-            ppo.record(obs, taken, reward, done, np.ones(2, dtype=bool), extras)
-            obs, start = nxt, done
+        _idle_rollout(ppo)
         stats = ppo.update([demo._replace(first=first)])
         results[(coef, first)] = (_demo_log_prob(ppo, demo) - before, stats)
     gain, stats = results[(1.0, 0)]
@@ -375,14 +379,7 @@ def test_self_imitation_draws_its_successes_by_their_weights() -> None:
         cfg = PPOConfig(**{**TINY, "sil_coef": 1.0, "sil_updates": 4, "sil_episodes": 1})
         ppo = RecurrentPPO(OBS_SHAPE, 3, cfg, seed=0)
         before = _demo_log_prob(ppo, demo)
-        env = Corridor(2, limit=3)
-        obs, hidden, start = env.obs(), ppo.initial_state(2), np.ones(2, dtype=bool)
-        for _ in range(40):
-            _, hidden, extras = ppo.act(obs, hidden, start)
-            taken = np.full(2, 2)
-            nxt, reward, done, _ = env.step(taken)
-            ppo.record(obs, taken, reward, done, np.ones(2, dtype=bool), extras)
-            obs, start = nxt, done
+        _idle_rollout(ppo)
         ppo.update(demos)
         changes.append(_demo_log_prob(ppo, demo) - before)
     np.testing.assert_allclose(changes[1], changes[0], atol=1e-6)
