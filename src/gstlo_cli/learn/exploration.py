@@ -172,7 +172,9 @@ class PPOConfig:
     """Draw self-imitation's successes evenly by how they end (their ``ending_key``: the task
     and the last image) from ``B_P`` and the ending reserve together, rather than uniformly
     from ``B_P``: a route that is taken often cannot crowd out the others (Grounder's
-    ``_sil_demos``). False: uniform over ``B_P``, as before."""
+    ``_sil_demos``). The reserve is kept when ``agreement_states`` and ``agreement_by_ending``
+    are on (the defaults); without it, ``B_P`` alone, by ending. False: uniform over ``B_P``,
+    as before."""
     sil_value_coef: float = 0.01
     """Weight of self-imitation's value term ``0.5 max(G - V, 0)^2`` (Oh et al.: 0.01)."""
 

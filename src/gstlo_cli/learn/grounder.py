@@ -113,9 +113,9 @@ Decisions where the paper is vague are documented on ``LearnerConfig`` fields an
   It is not potential-based shaping in the sense of Ng et al. (1999): nothing is taken back at
   the episode's end, since the point is to favour episodes that change the map. Why: on
   MiniHack's tasks that need five or six objects in one episode (protocol tasks 1 and 5) no
-  setting of the count bonus, NovelD or
-  self-imitation gave one success in 2 M steps; the count bonus pays for any rare view, and a
-  view is rare as much for where the hero stands as for what it ate. Measured with uniform
+  setting of the count bonus, NovelD or self-imitation gave one success in 2 M steps; the
+  count bonus pays for any rare view, and a view is rare as much for where the hero stands as
+  for what it ate. Measured with uniform
   random actions (80 x 80 images, 60 episodes): an episode's last image differs from its first
   in 1.3 % of the pixels when it touched no object (the hero's start cell and its cell now),
   1.7 % after one object and 1.8 to 2.7 % after two to four. It reads nothing but the
