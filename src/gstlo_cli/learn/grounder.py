@@ -115,11 +115,10 @@ Decisions where the paper is vague are documented on ``LearnerConfig`` fields an
   MiniHack's tasks that need five or six objects in one episode (protocol tasks 1 and 5) no
   setting of the count bonus, NovelD or self-imitation gave one success in 2 M steps; the
   count bonus pays for any rare view, and a view is rare as much for where the hero stands as
-  for what it ate. Measured with uniform
-  random actions (80 x 80 images, 60 episodes): an episode's last image differs from its first
-  in 1.3 % of the pixels when it touched no object (the hero's start cell and its cell now),
-  1.7 % after one object and 1.8 to 2.7 % after two to four. It reads nothing but the
-  observations.
+  for what it ate. Measured with uniform random actions (80 x 80 images, 60 episodes): an
+  episode's last image differs from its first in 1.3 % of the pixels when it touched no
+  object (the hero's start cell and its cell now), 1.7 % after one object and 1.8 to 2.7 %
+  after two to four. It reads nothing but the observations.
 - Self-imitation (``ppo.sil_coef``, not in the paper, 0 by default; ``learn.exploration``'s
   docstring): every PPO update of task ``k`` also imitates task ``k``'s stored successes where
   their return beats the critic (``_sil_demos``). It reads ``B_P``, what the learner kept;
@@ -139,7 +138,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import time
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -865,26 +864,21 @@ class Grounder:
 
         reopened = self.rebuilt[k].reopened
         by_ending = self.config.ppo.sil_by_ending
-        pool = list(self.positive)
+        pool = self.positive
         if by_ending:  # B_P and the reserve, each episode once
-            held = {t.episode_id for t in pool}
-            pool += [t for t in self.reserve if t.episode_id not in held]
-        kept = []
-        for traj in pool:
-            unpaid = traj.node in reopened and not traj.novel
-            if traj.task != k or len(traj.actions) < 1 or unpaid:
-                continue
-            kept.append(traj)
-        sizes: dict = {}
-        if by_ending:
-            keys = [ending_key(t) for t in kept]
-            for key in keys:
-                sizes[key] = sizes.get(key, 0) + 1
+            pool = {t.episode_id: t for t in (*self.positive, *self.reserve)}.values()
+        kept = [
+            t
+            for t in pool
+            if t.task == k and len(t.actions) >= 1 and not (t.node in reopened and not t.novel)
+        ]
+        keys = [ending_key(t) for t in kept] if by_ending else [None] * len(kept)
+        sizes = Counter(keys)
         out = []
-        for i, traj in enumerate(kept):
+        for traj, key in zip(kept, keys, strict=True):
             stages = traj.stage_indices
             first = max(0, int(traj.cond_index), int(stages.max()) if stages.size else 0)
-            weight = 1.0 / sizes[keys[i]] if by_ending else 1.0
+            weight = 1.0 / sizes[key] if by_ending else 1.0
             out.append(Demo(traj.obs, traj.actions, first, self.config.success_reward, weight))
         return out
 
