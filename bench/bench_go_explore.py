@@ -76,6 +76,31 @@ def cell_key(obs: np.ndarray, cells: int, levels: int) -> np.ndarray:
     return (grey * levels / 256).astype(np.uint8).ravel()
 
 
+class Keyer:
+    """The archive key of each step of a path: the cell image, and with ``order`` also the
+    order in which its grey values came to differ from the first image's (each value that
+    differs now, ranked by the step its current run of differing began). The image cannot show
+    in which order food was eaten; with ``order`` two paths that ate it in different orders
+    reach different cells."""
+
+    def __init__(self, first: np.ndarray, order: bool) -> None:
+        self.first, self.order = first, order
+        self.since = np.full(first.shape, -1, dtype=np.int64)
+        self.t = 0
+
+    def __call__(self, k: np.ndarray) -> tuple[bytes, int]:
+        self.t += 1
+        diff = k != self.first
+        changed = int(diff.sum())
+        if not self.order:
+            return k.tobytes(), changed
+        self.since[~diff] = -1
+        self.since[diff & (self.since < 0)] = self.t
+        idx = np.flatnonzero(diff)
+        ranked = idx[np.argsort(self.since[idx], kind="stable")].astype(np.uint8)
+        return k.tobytes() + b"|" + ranked.tobytes(), changed
+
+
 def go_explore(
     env,
     steps: int,
@@ -90,12 +115,14 @@ def go_explore(
     reset_seed: int,
     stop_at_first: bool,
     paths: int = 1,
+    order: bool = False,
 ) -> dict:
     rng = np.random.default_rng(seed)
     n_actions = int(env.action_space.n)
     obs, _ = env.reset(seed=reset_seed)
     first_key = cell_key(obs, cells, levels)
-    archive: dict[bytes, Cell] = {first_key.tobytes(): Cell([()], 0, frozenset())}
+    start_key = Keyer(first_key, order)(first_key)[0]
+    archive: dict[bytes, Cell] = {start_key: Cell([()], 0, frozenset())}
     used = episodes = successes = mismatches = 0
     first_success = None
     start = time.perf_counter()
@@ -116,14 +143,17 @@ def go_explore(
         episodes += 1
         touched: set = set()
         ended = False
+        keyer = Keyer(first_key, order)
+        kb = keyer(cell_key(obs, cells, levels))[0]
         for a in route:
             obs, _, term, trunc, info = env.step(a)
             used += 1
             touched |= set(info["labels"])  # the report's histogram only
+            kb = keyer(cell_key(obs, cells, levels))[0]
             ended = term or trunc
             if ended:
                 break
-        if ended or cell_key(obs, cells, levels).tobytes() != key:
+        if ended or kb != key:
             mismatches += 1
             continue
         actions = list(route)
@@ -141,11 +171,9 @@ def go_explore(
                 break
             if term or trunc:
                 break
-            k = cell_key(obs, cells, levels)
-            kb = k.tobytes()
+            kb, changed = keyer(cell_key(obs, cells, levels))
             old = archive.get(kb)
             if old is None:
-                changed = int((k != first_key).sum())
                 archive[kb] = Cell([tuple(actions)], changed, frozenset(touched))
             else:
                 old.offer(tuple(actions), frozenset(touched), paths, rng)
@@ -177,6 +205,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0, help="the picks' and actions' RNG")
     parser.add_argument("--reset-seed", type=int, default=1234, help="the one reset seed")
     parser.add_argument("--paths", type=int, default=1, help="paths kept per cell (returns)")
+    parser.add_argument("--order", action="store_true", help="cells keep the order of changes")
     parser.add_argument("--stop-at-first", action="store_true")
     parser.add_argument("--cell-px", type=int, default=8, help="minihack: pixels per cell")
     parser.add_argument("--size", type=int, default=None, help="letter/room: map side")
@@ -222,6 +251,7 @@ def main() -> None:
             reset_seed=args.reset_seed,
             stop_at_first=args.stop_at_first,
             paths=args.paths,
+            order=args.order,
         )
     finally:
         env.close()
