@@ -208,6 +208,7 @@ def main() -> None:
     parser.add_argument("--order", action="store_true", help="cells keep the order of changes")
     parser.add_argument("--stop-at-first", action="store_true")
     parser.add_argument("--cell-px", type=int, default=8, help="minihack: pixels per cell")
+    parser.add_argument("--max-steps", type=int, default=None, help="the env's time limit")
     parser.add_argument("--size", type=int, default=None, help="letter/room: map side")
     parser.add_argument("--letters", type=int, default=None, help="letter/room: letters")
     args = parser.parse_args()
@@ -223,7 +224,7 @@ def main() -> None:
     options: dict = {}
     if args.env == "minihack":
         options["cell_px"] = args.cell_px
-    for name in ("size", "letters"):
+    for name in ("size", "letters", "max_steps"):
         if getattr(args, name) is not None:
             options[name] = getattr(args, name)
     try:
@@ -255,11 +256,8 @@ def main() -> None:
         )
     finally:
         env.close()
-    settings = {
-        k: v
-        for k, v in vars(args).items()
-        if k not in ("env", "task", "cell_px", "size", "letters")  # those are in env_options
-    }
+    in_options = ("env", "task", "cell_px", "size", "letters", "max_steps")  # in env_options
+    settings = {k: v for k, v in vars(args).items() if k not in in_options}
     report = {
         "benchmark": "go_explore",
         "env": args.env,

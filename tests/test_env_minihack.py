@@ -365,3 +365,30 @@ def test_task_wrapper_apple_then_stone_succeeds():
         assert reward == (10.0 if last else 0.0)
     assert first_completion("apple;stone", trace) == len(trace)
     task.close()
+
+
+def test_the_protocols_six_object_task_completes_along_the_evaluators_plan():
+    """Task 1 of the MiniHack protocol needs all six objects, in orders the image cannot show,
+    and no exploration tried has completed it (docs/benchmarks.md). It is completable: the
+    evaluator's shortest plan, played in NetHack through the task wrapper, succeeds on its last
+    step, well inside the 200-step limit (four meals, so satiation does not stop the hero)."""
+    wrappers = pytest.importorskip("gstlo_cli.envs.wrappers")
+    from gstlo_cli.tl import as_formula, compile_fsm, language
+
+    formula = "(pancake;meat)&orange;stone&apple&rock"
+    task = wrappers.TaskWrapper(MiniHackEnv(layout_seed=0), formula)
+    for seed in (0, 5):
+        _, info = task.reset(seed=seed)
+        start = info["agent_pos"]
+        plans = [
+            p
+            for w in language(compile_fsm(as_formula(formula)))
+            if (p := task.unwrapped.shortest_plan(list(w), start)) is not None
+        ]
+        plan = min(plans, key=len)
+        assert 30 <= len(plan) <= 60
+        for i, a in enumerate(plan):
+            _, reward, term, trunc, info = task.step(a)
+            last = i == len(plan) - 1
+            assert info["success"] is last and term is last and not trunc
+    task.close()
