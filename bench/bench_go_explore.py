@@ -1,4 +1,4 @@
-"""Can a strong exploration baseline find a first success of the protocol's tasks? (issue 4)
+"""Does another explorer find a first success of the protocol's tasks? (issue 4)
 
 Until ``pi_exp`` has one success, eq. 5, the FSM and the FF heads have nothing to start from
 (``bench_random_success.py``). This runs the exploration phase of Go-Explore (Ecoffet et al.,
@@ -13,8 +13,10 @@ more than ``--change-cap`` of them weighs 1e-3 (in MiniHack, blindness draws the
 see docs/benchmarks.md).
 
 Returning by replay is something the learner cannot do (its episodes start where the
-environment puts them, and it has no archive), so this is an upper reference for exploration
-from images and the success bit, not a method of gstlo. Every step counts, the replayed ones
+environment puts them, and it has no archive), so this is a reference explorer from images and
+the success bit with a capability the learner lacks, not a method of gstlo, nor a bound: on
+MiniHack's task 0 `pi_exp` with self-imitation had its first success by 160 k steps with seed 0
+and by 520 k with seed 1, and this at 522 k (docs/benchmarks.md). Every step counts, the replayed ones
 too. The cells, the picks and the exploration read the image and the success bit only; the
 ``objects_touched`` histogram (how many of the map's symbols the stored path of each cell
 touched) reads ``info["labels"]`` for the report and nothing else.
