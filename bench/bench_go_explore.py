@@ -16,8 +16,8 @@ Returning by replay is something the learner cannot do (its episodes start where
 environment puts them, and it has no archive), so this is a reference explorer from images and
 the success bit with a capability the learner lacks, not a method of gstlo, nor a bound: on
 MiniHack's task 0 `pi_exp` with self-imitation had its first success by 160 k steps with seed 0
-and by 520 k with seed 1, and this at 522 k (docs/benchmarks.md). Every step counts, the replayed ones
-too. The cells, the picks and the exploration read the image and the success bit only; the
+and by 520 k with seed 1, and this at 522 k (docs/benchmarks.md). Every step counts, the
+replayed ones too. The cells, the picks and the exploration read the image and the success bit only; the
 ``objects_touched`` histogram (how many of the map's symbols the stored path of each cell
 touched) reads ``info["labels"]`` for the report and nothing else.
 
