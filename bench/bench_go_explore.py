@@ -12,14 +12,19 @@ with random actions for ``--explore`` steps, repeating the last action with prob
 more than ``--change-cap`` of them weighs 1e-3 (in MiniHack, blindness draws the whole map dark;
 see docs/benchmarks.md).
 
+With ``--paths N`` a cell keeps, besides its shortest path, a uniform sample of N - 1 others,
+and a return takes one of them at random; with ``--order`` a cell is also told apart by the
+order in which its values came to differ from the first image's (``Keyer``), since the image
+cannot show in which order food was eaten.
+
 Returning by replay is something the learner cannot do (its episodes start where the
 environment puts them, and it has no archive), so this is a reference explorer from images and
-the success bit with a capability the learner lacks, not a method of gstlo, nor a bound: on
-MiniHack's task 0 `pi_exp` with self-imitation had its first success by 160 k steps with seed 0
-and by 520 k with seed 1, and this at 522 k (docs/benchmarks.md). Every step counts, the
-replayed ones too. The cells, the picks and the exploration read the image and the success bit only; the
-``objects_touched`` histogram (how many of the map's symbols the stored path of each cell
-touched) reads ``info["labels"]`` for the report and nothing else.
+the success bit with a capability the learner lacks; it is not a method of gstlo, nor a bound:
+on MiniHack's task 0, `pi_exp` with self-imitation had its first success by 160 k steps with
+seed 0 and by 520 k with seed 1, and this at 522 k (docs/benchmarks.md). Every step counts,
+the replayed ones too. The cells, the picks and the exploration read the image and the success
+bit only; the ``objects_touched`` histogram (how many of the map's symbols the stored path of
+each cell touched) reads ``info["labels"]`` for the report and nothing else.
 
     .venv/bin/python bench/bench_go_explore.py --task "(pancake;meat)&orange;stone&apple&rock"
     .venv/bin/python bench/bench_go_explore.py --env letter --size 7 --letters 3 --task "a;b" \
