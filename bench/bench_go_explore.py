@@ -104,7 +104,7 @@ class Keyer:
         self.since[~diff] = -1
         self.since[diff & (self.since < 0)] = self.t
         idx = np.flatnonzero(diff)
-        ranked = idx[np.argsort(self.since[idx], kind="stable")].astype(np.uint8)
+        ranked = idx[np.argsort(self.since[idx], kind="stable")].astype(np.uint16)
         return k.tobytes() + b"|" + ranked.tobytes(), changed
 
 
