@@ -134,16 +134,15 @@ def go_explore(
     first_success = None
     start = time.perf_counter()
     while used < steps and not (stop_at_first and successes):
-        keys = list(archive)
+        entries = list(archive.items())
         weights = np.array(
             [
                 (np.exp(alpha * c.changed) if c.changed <= change_cap else 1e-3)
                 / np.sqrt(1 + c.picks + 0.1 * c.seen)
-                for c in (archive[k] for k in keys)
+                for _, c in entries
             ]
         )
-        key = keys[rng.choice(len(keys), p=weights / weights.sum())]
-        cell = archive[key]
+        key, cell = entries[rng.choice(len(entries), p=weights / weights.sum())]
         cell.picks += 1
         route = cell.paths[int(rng.integers(len(cell.paths)))]
         obs, _ = env.reset(seed=reset_seed)

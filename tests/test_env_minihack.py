@@ -373,17 +373,16 @@ def test_the_protocols_six_object_task_completes_along_the_evaluators_plan():
     evaluator's shortest plan, played in NetHack through the task wrapper, succeeds on its last
     step, well inside the 200-step limit (four meals, so satiation does not stop the hero)."""
     wrappers = pytest.importorskip("gstlo_cli.envs.wrappers")
-    from gstlo_cli.tl import as_formula, compile_fsm, language
+    from gstlo_cli.tl import language
 
     formula = "(pancake;meat)&orange;stone&apple&rock"
     task = wrappers.TaskWrapper(MiniHackEnv(layout_seed=0), formula)
+    words = language(task.fsm)
     for seed in (0, 5):
         _, info = task.reset(seed=seed)
         start = info["agent_pos"]
         plans = [
-            p
-            for w in language(compile_fsm(as_formula(formula)))
-            if (p := task.unwrapped.shortest_plan(list(w), start)) is not None
+            p for w in words if (p := task.unwrapped.shortest_plan(list(w), start)) is not None
         ]
         plan = min(plans, key=len)
         assert 30 <= len(plan) <= 60
